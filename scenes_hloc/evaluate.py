@@ -1,0 +1,160 @@
+"""Relative-pose benchmark of a posed collection (the paper's evaluation protocol).
+
+Per pair: essential-matrix RANSAC on the matches (0.5 px), pose error = max(rotation angle,
+translation-direction angle), matching precision = share of matches whose squared symmetric
+epipolar distance in normalised coordinates is below ``epi_threshold`` (5e-4 indoor, 1e-4
+outdoor). A pair with too few matches or a failed estimate has an infinite pose error: it is
+counted in every statistic, never dropped. Precision is averaged over the pairs that have matches.
+"""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import logger
+from .geometry import (essential_from_pose, estimate_relative_pose, pose_auc, pose_error, relative_pose,
+                       symmetric_epipolar_distance)
+from .io import atomic_write
+from .io.colmap import posed_images, read_model, undistort_keypoints
+from .io.h5 import find_pair, open_h5, read_matched_keypoints
+from .io.pairs import parse_pairs
+from .matching import match_image_pair, read_image
+from .models import get_conf, load_model
+
+THRESHOLDS = (5, 10, 20)
+SUMMARY_KEYS = ("n_pairs", "auc@5", "auc@10", "auc@20", "precision", "rot<5", "rot<10", "rot<20",
+                "trans<5", "trans<10", "trans<20", "median_rot", "median_trans")
+
+
+def ground_truth(info0, info1):
+    """Relative pose (R [3, 3], t [3]) and essential matrix of image1 w.r.t. image0, float64 numpy."""
+    R0, t0, R1, t1 = (torch.from_numpy(np.asarray(x, np.float64)) for x in (info0["R"], info0["t"], info1["R"], info1["t"]))
+    R, t = relative_pose(R0, t0, R1, t1)
+    return R.numpy(), t.numpy(), essential_from_pose(R, t).numpy()
+
+
+def evaluate_matches(kpts0, kpts1, info0, info1, epi_threshold=5e-4, ransac_threshold=0.5):
+    """Metrics of one pair's matches [M, 2] (hloc pixels of the original images).
+
+    ``info0`` / ``info1`` are entries of ``posed_images``. Returns n_matches, err_R, err_t (degrees,
+    inf on failure), precision (None without matches).
+    """
+    kpts0 = undistort_keypoints(info0["camera"], kpts0)
+    kpts1 = undistort_keypoints(info1["camera"], kpts1)
+    R_gt, t_gt, E_gt = ground_truth(info0, info1)
+    row = {"n_matches": int(len(kpts0)), "err_R": math.inf, "err_t": math.inf, "precision": None}
+    if len(kpts0):
+        distances = symmetric_epipolar_distance(
+            torch.from_numpy(kpts0), torch.from_numpy(kpts1),
+            torch.from_numpy(info0["K"]), torch.from_numpy(info1["K"]), torch.from_numpy(E_gt))
+        row["precision"] = float((distances < epi_threshold).double().mean())
+    estimate = estimate_relative_pose(kpts0, kpts1, info0["K"], info1["K"], threshold=ransac_threshold)
+    if estimate is not None:
+        err_R, err_t = pose_error(torch.from_numpy(R_gt), torch.from_numpy(t_gt),
+                                  torch.from_numpy(estimate[0]), torch.from_numpy(estimate[1]))
+        row["err_R"], row["err_t"] = float(err_R), float(err_t)
+    return row
+
+
+def summarize(rows):
+    """The paper's table entries (percentages and median degrees) from per-pair rows."""
+    err_R = np.array([r["err_R"] for r in rows], dtype=np.float64)
+    err_t = np.array([r["err_t"] for r in rows], dtype=np.float64)
+    aucs = pose_auc(np.maximum(err_R, err_t), THRESHOLDS)
+    precisions = [r["precision"] for r in rows if r["precision"] is not None]
+    summary = {"n_pairs": len(rows)}
+    summary.update({f"auc@{t}": 100 * aucs[t] for t in THRESHOLDS})
+    summary["precision"] = 100 * float(np.mean(precisions)) if precisions else 0.0
+    summary.update({f"rot<{t}": 100 * float(np.mean(err_R < t)) if rows else 0.0 for t in THRESHOLDS})
+    summary.update({f"trans<{t}": 100 * float(np.mean(err_t < t)) if rows else 0.0 for t in THRESHOLDS})
+    summary["median_rot"] = float(np.median(err_R)) if rows else math.inf
+    summary["median_trans"] = float(np.median(err_t)) if rows else math.inf
+    return summary
+
+
+def format_table(results, title=None):
+    """The summary as two text tables laid out like the paper's (main and supplementary)."""
+    s = results
+    lines = [title] if title else []
+    lines += [f"pairs: {s['n_pairs']}",
+              "| AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|",
+              f"| {s['auc@5']:.1f} | {s['auc@10']:.1f} | {s['auc@20']:.1f} | {s['precision']:.1f} |", "",
+              "| R<5 | R<10 | R<20 | t<5 | t<10 | t<20 | med R | med t |", "|---|---|---|---|---|---|---|---|",
+              "| " + " | ".join(f"{s[k]:.1f}" for k in SUMMARY_KEYS[5:11])
+              + f" | {_fmt_median(s['median_rot'])} | {_fmt_median(s['median_trans'])} |"]
+    return "\n".join(lines)
+
+
+def _fmt_median(value):
+    return "inf" if value is None or not math.isfinite(value) else f"{value:.2f}"
+
+
+def _finite_or_none(value):
+    return value if value is None or math.isfinite(value) else None
+
+
+def check_inputs(pairs, images, model_path, image_dir=None, features=None, matches=None):
+    """Fail before any work if a pair names an image absent from the model, the image folder or the h5 files."""
+    names = sorted({name for pair in pairs for name in pair})
+    missing = [n for n in names if n not in images]
+    if missing:
+        raise KeyError(f"Pairs name images absent from the COLMAP model {model_path}: {missing[:5]}"
+                       + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
+    if image_dir is not None:
+        absent = [n for n in names if not (Path(image_dir) / n).exists()]
+        if absent:
+            raise FileNotFoundError(f"Images missing from {image_dir}: {absent[:5]}"
+                                    + (f" and {len(absent) - 5} more" if len(absent) > 5 else ""))
+    if features is not None:
+        with open_h5(features) as hfile:
+            absent = [n for n in names if n not in hfile or "keypoints" not in hfile[n]]
+        if absent:
+            raise KeyError(f"Features file {features} has no keypoints for {absent[:5]}"
+                           + (f" and {len(absent) - 5} more" if len(absent) > 5 else ""))
+    if matches is not None:
+        with open_h5(matches) as hfile:
+            for name0, name1 in pairs:
+                find_pair(hfile, name0, name1)
+
+
+def main(image_dir, model, pairs, features=None, matches=None, conf=None, weights=None, output=None,
+         epi_threshold=5e-4, ransac_threshold=0.5, device=None):
+    """Evaluate matches from hloc files (``features`` + ``matches``) or from a matcher ``conf``.
+
+    Returns {summary keys..., "pairs": [per-pair rows]}; also writes it as JSON to ``output``.
+    """
+    if (conf is None) == (features is None or matches is None):
+        raise ValueError("Give either features and matches h5 files, or a matcher conf.")
+    if conf is not None:
+        conf = get_conf(conf, weights=weights)
+    reconstruction = read_model(model)
+    images = posed_images(reconstruction, model)
+    pair_list = parse_pairs(pairs)
+    if not pair_list:
+        raise ValueError(f"Pairs file {pairs} lists no pairs.")
+    check_inputs(pair_list, images, model, image_dir if conf is not None else None, features, matches)
+    if conf is not None:
+        matcher = load_model(conf["model"], device)
+        grayscale = conf["preprocessing"].get("grayscale", True)
+
+    rows = []
+    for name0, name1 in tqdm(pair_list, desc="evaluate", unit="pair"):
+        if conf is not None:
+            kpts0, kpts1, _ = match_image_pair(matcher, read_image(Path(image_dir) / name0, grayscale),
+                                               read_image(Path(image_dir) / name1, grayscale), conf["preprocessing"])
+        else:
+            kpts0, kpts1, _ = read_matched_keypoints(features, matches, name0, name1)
+        row = evaluate_matches(kpts0, kpts1, images[name0], images[name1], epi_threshold, ransac_threshold)
+        rows.append({"pair": f"{name0} {name1}", **row})
+
+    results = summarize(rows)
+    results = {k: _finite_or_none(v) if isinstance(v, float) else v for k, v in results.items()}
+    results["pairs"] = [{k: _finite_or_none(v) if isinstance(v, float) else v for k, v in r.items()} for r in rows]
+    if output is not None:
+        with atomic_write(output) as tmp:
+            tmp.write_text(json.dumps(results, indent=1))
+        logger.info("Wrote %s", output)
+    return results

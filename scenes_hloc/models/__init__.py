@@ -1,0 +1,55 @@
+"""Matcher registry.
+
+Every matcher follows hloc's dense-matcher contract, extended to any pair of image sizes:
+
+    model({"image0": [1, C, H0, W0], "image1": [1, C, H1, W1]})  (float in [0, 1])
+      -> {"keypoints0": [M, 2], "keypoints1": [M, 2], "scores": [M]}
+
+with (x, y) in pixels of the given tensors, origin at the centre of the top-left pixel, and
+keypoints0 the sub-pixel refined side. Named confs are hloc-shaped: a ``model`` dict (its
+``name`` selects the module) and a ``preprocessing`` dict (see ``scenes_hloc.matching``).
+"""
+import copy
+import importlib
+
+import torch
+
+# model name -> module defining exactly one matcher class named ``Matcher``
+MODEL_MODULES = {
+    "sift": "scenes_hloc.models.sift",
+}
+
+confs = {
+    "sift": {
+        "model": {"name": "sift", "max_keypoints": 8192, "ratio_threshold": 0.8},
+        "preprocessing": {"grayscale": True, "resize_max": 1600},
+    },
+}
+
+
+def default_device(device=None):
+    """The requested device, else cuda if available, else cpu."""
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def get_conf(name_or_conf, **model_overrides):
+    """A deep copy of a named conf (or of the given conf dict), with ``model`` keys overridden."""
+    if isinstance(name_or_conf, str):
+        if name_or_conf not in confs:
+            raise KeyError(f"Unknown matcher conf '{name_or_conf}'; available: {', '.join(sorted(confs))}")
+        conf = copy.deepcopy(confs[name_or_conf])
+    else:
+        conf = copy.deepcopy(name_or_conf)
+    conf["model"].update({k: v for k, v in model_overrides.items() if v is not None})
+    return conf
+
+
+def load_model(model_conf, device=None):
+    """Instantiate the matcher of ``model_conf["name"]`` in eval mode on ``device``."""
+    name = model_conf.get("name")
+    if name not in MODEL_MODULES:
+        raise KeyError(f"Unknown matcher model '{name}'; available: {', '.join(sorted(MODEL_MODULES))}")
+    module = importlib.import_module(MODEL_MODULES[name])
+    return module.Matcher(model_conf).eval().to(default_device(device))

@@ -1,0 +1,90 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from scenes import two_view_scene
+from scenes_hloc import evaluate
+from scenes_hloc.io.colmap import write_posed_model
+from scenes_hloc.io.h5 import matches_from_indices, write_features, write_h5, write_matches
+from scenes_hloc.io.pairs import write_pairs
+
+
+def _posed_collection(tmp_path, num_pairs=6, noise=0.0, seed=0):
+    """A model of 2 * num_pairs images and hloc files holding projected (optionally noisy) matches."""
+    names, K, R, t, pairs = [], [], [], [], []
+    rng = np.random.default_rng(seed)
+    with write_h5(tmp_path / "feats.h5") as features, write_h5(tmp_path / "matches.h5") as matches:
+        for i in range(num_pairs):
+            _, cameras, kpts0, kpts1 = two_view_scene(seed + i)
+            pair = (f"seq/{2 * i:03d}.png", f"seq/{2 * i + 1:03d}.png")
+            for name, (K_, R_, t_), kpts in zip(pair, cameras, (kpts0, kpts1)):
+                names.append(name), K.append(K_), R.append(R_), t.append(t_)
+                write_features(features, name, kpts + rng.normal(0, noise, kpts.shape), image_size=(640, 480))
+            indices = np.stack([np.arange(len(kpts0))] * 2, 1)
+            write_matches(matches, *pair, *matches_from_indices(indices, np.ones(len(indices)), len(kpts0)))
+            pairs.append(pair)
+    write_posed_model(tmp_path / "sparse", names, K, R, t, [(640, 480)] * len(names))
+    write_pairs(tmp_path / "pairs.txt", pairs)
+    return tmp_path / "sparse", tmp_path / "pairs.txt", tmp_path / "feats.h5", tmp_path / "matches.h5"
+
+
+def test_exact_matches_give_perfect_scores_and_json(tmp_path):
+    model, pairs, features, matches = _posed_collection(tmp_path)
+    results = evaluate.main(tmp_path, model, pairs, features=features, matches=matches, output=tmp_path / "r.json")
+    assert results["n_pairs"] == 6
+    assert results["auc@5"] > 99 and results["auc@20"] > 99.5
+    assert results["precision"] == 100.0 and results["rot<5"] == 100.0 and results["trans<5"] == 100.0
+    saved = json.loads((tmp_path / "r.json").read_text())
+    assert set(evaluate.SUMMARY_KEYS) <= set(saved)
+    assert set(saved["pairs"][0]) == {"pair", "n_matches", "err_R", "err_t", "precision"}
+    assert saved["pairs"][0]["pair"] == "seq/000.png seq/001.png"
+    assert "AUC@5" in evaluate.format_table(results)
+
+
+def test_noise_lowers_precision_at_the_tight_threshold(tmp_path):
+    model, pairs, features, matches = _posed_collection(tmp_path, noise=2.0)
+    loose = evaluate.main(tmp_path, model, pairs, features=features, matches=matches, epi_threshold=5e-4)
+    tight = evaluate.main(tmp_path, model, pairs, features=features, matches=matches, epi_threshold=1e-5)
+    assert tight["precision"] < loose["precision"]
+    assert 0 < loose["median_rot"] < 5
+
+
+def test_empty_matches_count_as_failures(tmp_path):
+    model, pairs, features, matches = _posed_collection(tmp_path, num_pairs=4)
+    with write_h5(matches) as hfile:
+        write_matches(hfile, "seq/000.png", "seq/001.png", np.full(10, -1, np.int32), np.zeros(10))
+    results = evaluate.main(tmp_path, model, pairs, features=features, matches=matches)
+    failed = results["pairs"][0]
+    assert failed["n_matches"] == 0 and failed["err_R"] is None and failed["precision"] is None
+    assert results["n_pairs"] == 4
+    assert results["auc@20"] == pytest.approx(75.0, abs=0.5)
+    assert results["rot<20"] == 75.0
+    assert results["precision"] == 100.0
+
+
+def test_bad_inputs_fail_before_any_work(tmp_path):
+    model, pairs, features, matches = _posed_collection(tmp_path, num_pairs=2)
+    bad_pairs = tmp_path / "bad.txt"
+    write_pairs(bad_pairs, [("seq/000.png", "seq/001.png"), ("seq/000.png", "elsewhere.png")])
+    with pytest.raises(KeyError, match="absent from the COLMAP model.*elsewhere.png"):
+        evaluate.main(tmp_path, model, bad_pairs, features=features, matches=matches)
+    unmatched = tmp_path / "unmatched.txt"
+    write_pairs(unmatched, [("seq/000.png", "seq/003.png")])
+    with pytest.raises(KeyError, match=r"Could not find pair \(seq/000.png, seq/003.png\)"):
+        evaluate.main(tmp_path, model, unmatched, features=features, matches=matches)
+    with pytest.raises(FileNotFoundError, match=r"Images missing from .*seq/000.png"):
+        evaluate.main(tmp_path / "no_images", model, pairs, conf="sift")
+    (tmp_path / "corrupt.h5").write_bytes(b"\x89HDF\r\n" + b"\0" * 64)
+    with pytest.raises(OSError, match="not a readable HDF5 file"):
+        evaluate.main(tmp_path, model, pairs, features=tmp_path / "corrupt.h5", matches=matches)
+    with pytest.raises(ValueError, match="either features and matches"):
+        evaluate.main(tmp_path, model, pairs, features=features)
+    with pytest.raises(KeyError, match="Unknown matcher conf 'nope'"):
+        evaluate.main(tmp_path, model, pairs, conf="nope")
+
+
+def test_infinite_medians_are_reported_as_null():
+    summary = evaluate.summarize([{"err_R": math.inf, "err_t": math.inf, "precision": None}])
+    assert summary["auc@5"] == 0 and summary["precision"] == 0 and math.isinf(summary["median_rot"])
