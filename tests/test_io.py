@@ -7,7 +7,7 @@ from scenes_hloc.io import atomic_write
 from scenes_hloc.io.colmap import posed_images, read_model, undistort_keypoints, write_posed_model
 from scenes_hloc.io.h5 import (find_pair, list_h5_names, matches_from_indices, names_to_pair, names_to_pair_old,
                                read_keypoints, read_matched_keypoints, read_matches, write_features, write_h5,
-                               write_matches)
+                               write_matches, write_raw_matches)
 from scenes_hloc.io.pairs import parse_pairs, parse_retrieval, unique_unordered, write_pairs
 
 
@@ -153,3 +153,16 @@ def test_non_finite_intrinsics_name_the_image(tmp_path):
     write_posed_model(tmp_path, ["bad.png"], K, np.eye(3)[None], np.zeros((1, 3)), [(20, 20)])
     with pytest.raises(ValueError, match="image bad.png has invalid intrinsics"):
         posed_images(read_model(tmp_path))
+
+
+def test_raw_matches_keep_exact_points_of_images_in_several_pairs(tmp_path):
+    rng = np.random.default_rng(0)
+    pair_matches = {("a.png", "b.png"): (rng.uniform(0, 99, (5, 2)), rng.uniform(0, 99, (5, 2)), np.ones(5)),
+                    ("c.png", "a.png"): (rng.uniform(0, 99, (3, 2)), rng.uniform(0, 99, (3, 2)), np.ones(3) / 2)}
+    write_raw_matches(tmp_path / "f.h5", tmp_path / "m.h5", pair_matches)
+    assert read_keypoints(tmp_path / "f.h5", "a.png").shape == (8, 2)
+    for (name0, name1), (kpts0, kpts1, scores) in pair_matches.items():
+        k0, k1, s = read_matched_keypoints(tmp_path / "f.h5", tmp_path / "m.h5", name0, name1)
+        np.testing.assert_allclose(k0, kpts0, atol=1e-5)
+        np.testing.assert_allclose(k1, kpts1, atol=1e-5)
+        np.testing.assert_allclose(s, scores)

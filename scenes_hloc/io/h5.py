@@ -156,3 +156,27 @@ def read_matched_keypoints(features_path, matches_path, name0, name1):
             raise IndexError(f"{matches_path}: pair ({name0}, {name1}) indexes keypoint {indices[:, side].max()} "
                              f"of {name}, which has {len(kpts)} keypoints in {features_path}.")
     return kpts0[indices[:, 0]], kpts1[indices[:, 1]], scores
+
+
+def write_raw_matches(features_path, matches_path, pair_matches):
+    """Write per-pair point matches as hloc files, without quantisation.
+
+    ``pair_matches``: {(name0, name1): (kpts0 [M, 2], kpts1 [M, 2], scores [M])}. Each image's
+    keypoints are the concatenation of its points over all its pairs, so every match keeps its
+    exact coordinates; ``matches0`` indexes into those.
+    """
+    keypoints, offsets = {}, {}
+    for (name0, name1), (kpts0, kpts1, _) in pair_matches.items():
+        for name, kpts in ((name0, kpts0), (name1, kpts1)):
+            offsets[(name0, name1, name)] = sum(len(k) for k in keypoints.get(name, []))
+            keypoints.setdefault(name, []).append(np.asarray(kpts, np.float32).reshape(-1, 2))
+    keypoints = {name: np.concatenate(parts) for name, parts in keypoints.items()}
+    with write_h5(features_path, append=False) as features:
+        for name, kpts in keypoints.items():
+            write_features(features, name, kpts)
+    with write_h5(matches_path, append=False) as matches:
+        for (name0, name1), (kpts0, _, scores) in pair_matches.items():
+            index = np.arange(len(kpts0))
+            indices = np.stack([index + offsets[(name0, name1, name0)], index + offsets[(name0, name1, name1)]], -1)
+            write_matches(matches, name0, name1,
+                          *matches_from_indices(indices, scores, len(keypoints[name0])))

@@ -1,0 +1,1 @@
+"""Training losses: SCENES' epipolar losses and the original correspondence losses."""

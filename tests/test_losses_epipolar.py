@@ -1,0 +1,116 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from scenes import intrinsics, random_pose
+from scenes_hloc.geometry import fundamental_from_pose, relative_pose
+from scenes_hloc.losses.epipolar import (coarse_epipolar_loss, combine, epipolar_cell_mask,
+                                         epipolar_pseudo_ground_truth, fine_epipolar_loss, grid_points)
+
+H_C, W_C, CELL = 6, 8, 8.0
+
+
+def _fundamental(seed=0):
+    rng = np.random.default_rng(seed)
+    K = intrinsics(focal=60.0, width=W_C * 8, height=H_C * 8)
+    (R0, t0), (R1, t1) = random_pose(rng, 10, 0.5), random_pose(rng, 10, 0.5)
+    R, t = relative_pose(*(torch.from_numpy(x) for x in (R0, t0, R1, t1)))
+    return fundamental_from_pose(torch.from_numpy(K), torch.from_numpy(K), R, t)
+
+
+def test_cell_mask_matches_brute_force_distances():
+    F = torch.stack([_fundamental(s) for s in range(3)])
+    mask = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    Fn = F.numpy()
+    for b in range(3):
+        for i in range(H_C * W_C):
+            x0 = np.array([(i % W_C) * CELL, (i // W_C) * CELL, 1.0])
+            a, bb, c = Fn[b] @ x0
+            for j in range(H_C * W_C):
+                x1, y1 = (j % W_C) * CELL, (j // W_C) * CELL
+                distance = abs(a * x1 + bb * y1 + c) / math.hypot(a, bb)
+                assert mask[b, i, j].item() == (distance <= math.sqrt(2) * CELL / 2), (b, i, j, distance)
+    assert mask.any(-1).float().mean() > 0.3  # the lines do cross the image
+
+
+def test_pseudo_ground_truth_is_best_on_line_cell_with_deterministic_ties():
+    F = _fundamental(1)[None]
+    on_line = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    conf = torch.rand(1, H_C * W_C, H_C * W_C, generator=torch.Generator().manual_seed(0))
+    target, rows = epipolar_pseudo_ground_truth(conf, on_line)
+    assert torch.equal(rows, on_line.any(-1))
+    assert (target.sum(-1) == rows.long()).all()  # exactly one positive per valid row
+    assert (target <= on_line).all()
+    for i in torch.nonzero(rows[0])[:, 0]:
+        j = torch.nonzero(target[0, i])[0, 0]
+        assert conf[0, i, j] == conf[0, i][on_line[0, i]].max()
+    tied, _ = epipolar_pseudo_ground_truth(torch.ones_like(conf), on_line)
+    first_on_line = on_line.float().argmax(-1)
+    assert torch.equal(tied.float().argmax(-1)[rows], first_on_line[rows])
+    whole, _ = epipolar_pseudo_ground_truth(conf, on_line, argmax=False)
+    assert torch.equal(whole, on_line)
+
+
+def test_pseudo_ground_truth_recovers_the_true_cell_on_a_planar_scene():
+    # fronto-parallel plane at depth 4, camera1 translated: the true match of every cell is known
+    K = torch.tensor([[64.0, 0, 31.5], [0, 64.0, 23.5], [0, 0, 1]], dtype=torch.float64)
+    R, t = torch.eye(3, dtype=torch.float64), torch.tensor([-0.5, -0.25, 0], dtype=torch.float64)
+    F = fundamental_from_pose(K, K, R, t)[None]
+    points0 = grid_points((H_C, W_C), (CELL, CELL), dtype=torch.float64)
+    true1 = points0 + K[0, 0] * t[:2] / 4.0  # shift of (-8, -4) px
+    true_cell = torch.round(true1[:, 1] / CELL) * W_C + torch.round(true1[:, 0] / CELL)
+    inside = (true1[:, 0] >= 0) & (true1[:, 1] >= 0)
+    conf = torch.rand(1, H_C * W_C, H_C * W_C, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 0.1
+    conf[0, torch.nonzero(inside)[:, 0], true_cell[inside].long()] = 0.9  # a model that is right, with clutter
+    on_line = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    target, rows = epipolar_pseudo_ground_truth(conf, on_line)
+    chosen = target[0].float().argmax(-1)
+    assert torch.equal(chosen[inside], true_cell[inside].long())
+    assert rows[0][inside].all()
+
+
+def test_coarse_losses_prefer_the_target_and_validate_names():
+    F = _fundamental(2)[None]
+    on_line = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    conf = torch.full((1, H_C * W_C, H_C * W_C), 0.02)
+    target, rows = epipolar_pseudo_ground_truth(conf, on_line)
+    sharp = conf.masked_fill(target, 0.9)
+    for kind in ("bce", "focal"):
+        assert coarse_epipolar_loss(sharp, target, rows, {"coarse_loss": kind}) < \
+            coarse_epipolar_loss(conf, target, rows, {"coarse_loss": kind})
+    with pytest.raises(ValueError, match="Unknown coarse_loss 'nll'"):
+        coarse_epipolar_loss(conf, target, rows, {"coarse_loss": "nll"})
+    no_rows = torch.zeros_like(rows)
+    assert coarse_epipolar_loss(conf.requires_grad_(), target, no_rows).item() == 0
+
+
+def test_fine_loss_gradient_moves_matches_toward_the_line_and_the_truth():
+    F = _fundamental(3)
+    rng = np.random.default_rng(0)
+    points0 = torch.from_numpy(rng.uniform(5, 40, (200, 2)))
+    lines = (torch.cat([points0, torch.ones(200, 1, dtype=torch.float64)], 1) @ F.T)
+    normals = lines[:, :2] / lines[:, :2].norm(dim=1, keepdim=True)
+    # a true correspondence somewhere on each line, and a prediction displaced off it
+    foot = -lines[:, 2:] * lines[:, :2] / lines[:, :2].norm(dim=1, keepdim=True) ** 2
+    along = torch.stack([-normals[:, 1], normals[:, 0]], 1)
+    truth = foot + along * torch.from_numpy(rng.uniform(-20, 20, (200, 1)))
+    prediction = (truth + torch.from_numpy(rng.normal(0, 3, (200, 2)))).requires_grad_(True)
+    loss = fine_epipolar_loss(points0, prediction, F[None], torch.zeros(200, dtype=torch.long))
+    loss.backward()
+    step = prediction - 0.5 * prediction.grad * 200
+    before = fine_epipolar_loss(points0, prediction.detach(), F[None], torch.zeros(200, dtype=torch.long))
+    after = fine_epipolar_loss(points0, step.detach(), F[None], torch.zeros(200, dtype=torch.long))
+    assert after < before
+    true_distance_gradient = (prediction.detach() - truth) / (prediction.detach() - truth).norm(dim=1, keepdim=True)
+    assert ((prediction.grad * true_distance_gradient).sum(1) > 0).all()
+    for kind in ("huber", "cauchy"):
+        assert fine_epipolar_loss(points0, prediction.detach(), F[None], torch.zeros(200, dtype=torch.long),
+                                  {"fine_loss": kind}) > 0
+
+
+def test_combination_honours_the_ablation_extremes():
+    coarse, fine = torch.tensor(2.0), torch.tensor(4.0)
+    assert combine(coarse, fine, 0.0) is coarse and combine(coarse, fine, 1.0) is fine
+    assert combine(coarse, fine, 0.25).item() == pytest.approx(2.5)
