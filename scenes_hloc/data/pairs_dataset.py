@@ -1,0 +1,145 @@
+"""Image pairs of a collection as network inputs, with their supervision.
+
+Each item (a dict, batched by the default collate):
+
+- ``image0``, ``image1``: [1, H, W] float in [0, 1] (grayscale network input);
+- ``mask0``, ``mask1``: [H, W] bool, False on padding;
+- ``F``: [3, 3] with x1ᵀ F x0 = 0 in input pixels (from the relative pose, or bootstrapped);
+- ``K0``, ``K1`` [3, 3] and ``T_0to1`` [4, 4] (``pose`` and ``depth`` supervision);
+- ``depth0``, ``depth1``: [H, W] camera z-depth at input resolution (``depth`` supervision);
+- ``scale0``, ``scale1``: [2] original / input pixel size; ``names``: (name0, name1).
+
+Supervision modes: ``pose`` (F from the collection's COLMAP model), ``bootstrap`` (F from a
+supervision h5 of ``training.bootstrap``), ``depth`` (correspondences from depth + pose: the
+original losses). Input size: ``image_size`` [W, H] resizes every image to exactly that size;
+``resize_max`` N scales the long side to N and pads bottom/right to N x N (San Francisco).
+"""
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..geometry import fundamental_from_pose
+from ..io.colmap import posed_images, read_model
+from ..io.pairs import parse_pairs
+from ..matching import read_image
+from .depth import depth_path, read_depth, relative_transform
+
+SUPERVISIONS = ("pose", "bootstrap", "depth")
+
+
+def resize_transform(scale):
+    """S [3, 3] mapping input pixels to original pixels (hloc's pixel-centre rule) for scale (sx, sy)."""
+    sx, sy = scale
+    return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+
+
+def fundamental_to_input(F, scale0, scale1):
+    """F between original images -> F between resized inputs (F_in = S1ᵀ F S0)."""
+    return resize_transform(scale1).T @ F @ resize_transform(scale0)
+
+
+def intrinsics_to_input(K, scale):
+    return np.linalg.inv(resize_transform(scale)) @ K
+
+
+def perturb_rotation(R, degrees, rng):
+    """R composed with a rotation of exactly ``degrees`` about a random axis (pose-noise ablation)."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return cv2.Rodrigues(axis * math.radians(degrees))[0] @ R
+
+
+class PairDataset(torch.utils.data.Dataset):
+    def __init__(self, image_dir, pairs, supervision="pose", model=None, bootstrap=None, depth_root=None,
+                 image_size=None, resize_max=None, pose_noise_deg=0.0, seed=0):
+        if supervision not in SUPERVISIONS:
+            raise ValueError(f"Unknown supervision '{supervision}'; expected one of {SUPERVISIONS}.")
+        if (image_size is None) == (resize_max is None):
+            raise ValueError("Give exactly one of image_size [W, H] and resize_max.")
+        self.image_dir = Path(image_dir)
+        self.pairs = parse_pairs(pairs) if isinstance(pairs, (str, Path)) else list(pairs)
+        self.supervision = supervision
+        self.image_size, self.resize_max = image_size, resize_max
+        self.pose_noise_deg, self.seed = pose_noise_deg, seed
+        self.depth_root = Path(depth_root) if depth_root is not None else None
+        self.images = None
+        if supervision in ("pose", "depth"):
+            if model is None:
+                raise ValueError(f"Supervision '{supervision}' needs the collection's COLMAP model.")
+            self.images = posed_images(read_model(model), model)
+            missing = sorted({n for p in self.pairs for n in p if n not in self.images})
+            if missing:
+                raise KeyError(f"Pairs name images absent from the COLMAP model {model}: {missing[:5]}")
+        if supervision == "depth" and self.depth_root is None:
+            raise ValueError("Supervision 'depth' needs depth_root (the folder holding depth/).")
+        if supervision == "bootstrap":
+            from ..training.bootstrap import read_supervision
+            if bootstrap is None:
+                raise ValueError("Supervision 'bootstrap' needs the supervision h5 of `scenes-hloc bootstrap`.")
+            fundamentals = read_supervision(bootstrap)
+            self.fundamentals = {}
+            for name0, name1 in self.pairs:
+                if (name0, name1) in fundamentals:
+                    self.fundamentals[(name0, name1)] = fundamentals[(name0, name1)]
+                elif (name1, name0) in fundamentals:
+                    self.fundamentals[(name0, name1)] = fundamentals[(name1, name0)].T
+            # pairs the bootstrap rejected carry no supervision
+            self.pairs = [p for p in self.pairs if p in self.fundamentals]
+            if not self.pairs:
+                raise ValueError(f"No pair of the list has accepted bootstrap supervision in {bootstrap}.")
+
+    def __len__(self):
+        return len(self.pairs)
+
+    def _input_size(self, width, height):
+        if self.image_size is not None:
+            return tuple(self.image_size)
+        factor = self.resize_max / max(width, height)
+        return max(int(round(width * factor)), 1), max(int(round(height * factor)), 1)
+
+    def _load(self, name):
+        image = read_image(self.image_dir / name, grayscale=True)
+        height, width = image.shape
+        new_w, new_h = self._input_size(width, height)
+        interpolation = cv2.INTER_AREA if new_w < width else cv2.INTER_LINEAR
+        resized = cv2.resize(image, (new_w, new_h), interpolation=interpolation)
+        canvas_w, canvas_h = (new_w, new_h) if self.image_size is not None else (self.resize_max,) * 2
+        canvas = np.zeros((canvas_h, canvas_w), np.float32)
+        canvas[:new_h, :new_w] = resized / 255.0
+        mask = np.zeros((canvas_h, canvas_w), bool)
+        mask[:new_h, :new_w] = True
+        return canvas, mask, np.array([width / new_w, height / new_h]), (new_w, new_h)
+
+    def _depth(self, name, new_size, canvas_shape):
+        depth = cv2.resize(read_depth(depth_path(self.depth_root, name)), new_size, interpolation=cv2.INTER_NEAREST)
+        canvas = np.zeros(canvas_shape, np.float32)
+        canvas[:depth.shape[0], :depth.shape[1]] = depth
+        return canvas
+
+    def __getitem__(self, index):
+        name0, name1 = self.pairs[index]
+        image0, mask0, scale0, size0 = self._load(name0)
+        image1, mask1, scale1, size1 = self._load(name1)
+        item = {"image0": torch.from_numpy(image0)[None], "image1": torch.from_numpy(image1)[None],
+                "mask0": torch.from_numpy(mask0), "mask1": torch.from_numpy(mask1),
+                "scale0": torch.from_numpy(scale0), "scale1": torch.from_numpy(scale1), "names": (name0, name1)}
+        if self.supervision == "bootstrap":
+            F = fundamental_to_input(self.fundamentals[(name0, name1)], scale0, scale1)
+        else:
+            info0, info1 = self.images[name0], self.images[name1]
+            K0, K1 = intrinsics_to_input(info0["K"], scale0), intrinsics_to_input(info1["K"], scale1)
+            T = relative_transform(info0, info1)
+            R_supervision = T[:3, :3]
+            if self.pose_noise_deg:
+                rng = np.random.default_rng((self.seed, index))
+                R_supervision = perturb_rotation(R_supervision, self.pose_noise_deg, rng)
+            F = fundamental_from_pose(*(torch.from_numpy(x) for x in (K0, K1, R_supervision, T[:3, 3]))).numpy()
+            item.update({"K0": torch.from_numpy(K0), "K1": torch.from_numpy(K1), "T_0to1": torch.from_numpy(T)})
+            if self.supervision == "depth":
+                item["depth0"] = torch.from_numpy(self._depth(name0, size0, image0.shape))
+                item["depth1"] = torch.from_numpy(self._depth(name1, size1, image1.shape))
+        item["F"] = torch.from_numpy(F / np.linalg.norm(F))
+        return item

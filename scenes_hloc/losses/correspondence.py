@@ -1,0 +1,122 @@
+"""The original LoFTR-family losses, supervised by correspondences from depth and pose.
+
+Used to pre-train a base model and to mix original-domain pairs into SCENES batches. Coordinates
+are input pixels; coarse cells are represented by their grid points (index · cell size).
+"""
+import torch
+
+from ..geometry import warp_points_with_depth
+from .epipolar import grid_points
+
+defaults = {
+    "coarse_loss": "nll",  # 'nll' (log-space dual softmax: trains from scratch), 'focal' (LoFTR), 'ce'
+    "focal_alpha": 0.25,
+    "focal_gamma": 2.0,
+    "depth_tolerance": 0.2,  # relative depth error of the occlusion test (LoFTR: 20 %)
+    "fine_correct_threshold": 1.0,  # window units: fine GT must fall inside the window
+    "fine_weight": 1.0,
+}
+
+
+@torch.no_grad()
+def coarse_ground_truth(data, depth_tolerance=defaults["depth_tolerance"]):
+    """LoFTR's coarse ground truth from depth: grid points warped both ways must round-trip.
+
+    Reads image0/1, depth0/1 [N, H, W], K0/K1 [N, 3, 3], T_0to1 [N, 4, 4], hw0_c, hw1_c and the
+    optional ``has_depth`` [N] (samples without depth get no ground truth). Writes
+    conf_matrix_gt [N, L, S], spv_b_ids, spv_i_ids, spv_j_ids and spv_w_pt0_i [N, L, 2] (image0
+    grid points warped into image1) with spv_w_pt0_valid [N, L].
+    """
+    (h0, w0), (h1, w1) = data["image0"].shape[2:], data["image1"].shape[2:]
+    (h0c, w0c), (h1c, w1c) = data["hw0_c"], data["hw1_c"]
+    cell0, cell1 = (w0 / w0c, h0 / h0c), (w1 / w1c, h1 / h1c)
+    n, device = data["image0"].shape[0], data["image0"].device
+    T_1to0 = torch.linalg.inv(data["T_0to1"].double())
+    points0 = grid_points((h0c, w0c), cell0, device, torch.float64).expand(n, -1, -1)
+    points1 = grid_points((h1c, w1c), cell1, device, torch.float64).expand(n, -1, -1)
+    w_pt0, valid0 = warp_points_with_depth(points0, data["depth0"], data["K0"], data["K1"], data["T_0to1"],
+                                           data["depth1"], depth_tolerance)
+    w_pt1, valid1 = warp_points_with_depth(points1, data["depth1"], data["K1"], data["K0"], T_1to0,
+                                           data["depth0"], depth_tolerance)
+
+    def nearest_cell(points, cell, hw_c):
+        x, y = (points[..., 0] / cell[0]).round().long(), (points[..., 1] / cell[1]).round().long()
+        inside = (x >= 0) & (x < hw_c[1]) & (y >= 0) & (y < hw_c[0])
+        return y.clamp(0, hw_c[0] - 1) * hw_c[1] + x.clamp(0, hw_c[1] - 1), inside
+
+    j_of_i, inside0 = nearest_cell(w_pt0, cell1, (h1c, w1c))
+    i_of_j, inside1 = nearest_cell(w_pt1, cell0, (h0c, w0c))
+    valid0, valid1 = valid0 & inside0, valid1 & inside1
+    round_trip = torch.gather(i_of_j, 1, j_of_i) == torch.arange(h0c * w0c, device=device)
+    positive = valid0 & torch.gather(valid1, 1, j_of_i) & round_trip
+    positive[:, 0] = False  # LoFTR never supervises cell 0 (it is where invalid warps collapse)
+    if "has_depth" in data:
+        valid0 &= data["has_depth"].bool()[:, None]
+        positive &= valid0
+    b_ids, i_ids = positive.nonzero(as_tuple=True)
+    j_ids = j_of_i[b_ids, i_ids]
+    conf_gt = torch.zeros(n, h0c * w0c, h1c * w1c, device=device)
+    conf_gt[b_ids, i_ids, j_ids] = 1
+    data.update(conf_matrix_gt=conf_gt, spv_b_ids=b_ids, spv_i_ids=i_ids, spv_j_ids=j_ids,
+                spv_w_pt0_i=w_pt0.float(), spv_w_pt0_valid=valid0)
+
+
+def coarse_loss(data, conf=None):
+    """Coarse loss on the ground-truth positives (padding-weighted mean); 0 without positives.
+
+    'nll': −log of the dual-softmax probability, computed in log space from ``log_conf_matrix``
+    (no clamp: the clamped form dies when training from scratch); 'focal': LoFTR's sparse focal
+    loss on the clamped ``conf_matrix``; 'ce': −log p on the clamped confidences.
+    """
+    conf = {**defaults, **(conf or {})}
+    positive = data["conf_matrix_gt"] > 0
+    if not positive.any():
+        return data["conf_matrix"].sum() * 0
+    if conf["coarse_loss"] == "nll":
+        return -data["log_conf_matrix"][positive].mean()
+    p = data["conf_matrix"][positive].clamp(1e-6, 1 - 1e-6)
+    if conf["coarse_loss"] == "focal":
+        return (-conf["focal_alpha"] * (1 - p) ** conf["focal_gamma"] * p.log()).mean()
+    if conf["coarse_loss"] == "ce":
+        return -p.log().mean()
+    raise ValueError(f"Unknown coarse_loss '{conf['coarse_loss']}'; expected 'nll', 'focal' or 'ce'.")
+
+
+def fine_ground_truth(data):
+    """expec_f_gt [M, 2]: the warped image0 grid point relative to each image1 window, in window units."""
+    (h1c, w1c), (h1f, w1f) = data["hw1_c"], data["hw1_f"]
+    h1, w1 = data["image1"].shape[2:]
+    cell = torch.tensor([w1 / w1c, h1 / h1c], device=data["j_ids"].device)
+    fine_scale = h1 / h1f
+    j_ids = data["j_ids"]
+    corner1 = torch.stack([j_ids % w1c, j_ids // w1c], 1) * cell
+    warped = data["spv_w_pt0_i"][data["b_ids"], data["i_ids"]]
+    return (warped - corner1) / fine_scale / (data["W"] // 2)
+
+
+def fine_loss(data, conf=None):
+    """LoFTR's l2_with_std on the coarse pairs whose fine ground truth lies inside the window.
+
+    As in LoFTR, every coarse pair (predicted or padded) whose image0 point has a valid warp counts.
+    """
+    conf = {**defaults, **(conf or {})}
+    expec_f = data["expec_f"]
+    if len(expec_f) == 0:
+        return expec_f.sum() * 0
+    target = fine_ground_truth(data)
+    supervised = data["spv_w_pt0_valid"][data["b_ids"], data["i_ids"]]
+    inside = target.abs().max(-1).values < conf["fine_correct_threshold"]
+    keep = supervised & inside
+    if not keep.any():
+        return expec_f.sum() * 0
+    inverse_std = 1.0 / expec_f[:, 2].clamp(min=1e-10)
+    weight = (inverse_std / inverse_std.mean()).detach()
+    return (weight[keep] * ((target[keep] - expec_f[keep, :2]) ** 2).sum(-1)).mean()
+
+
+def total_loss(data, conf=None):
+    """coarse + fine_weight · fine (LoFTR weights 1, 1); returns (loss, {name: value})."""
+    conf = {**defaults, **(conf or {})}
+    coarse = coarse_loss(data, conf)
+    fine = fine_loss(data, conf)
+    return coarse + conf["fine_weight"] * fine, {"coarse_gt": coarse.detach(), "fine_gt": fine.detach()}

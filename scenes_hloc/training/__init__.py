@@ -1,0 +1,1 @@
+"""Fine-tuning: the trainer, bootstrapped supervision and the distributed set-up."""

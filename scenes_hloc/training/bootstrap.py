@@ -1,0 +1,127 @@
+"""Bootstrapped supervision: fundamental matrices estimated from a base matcher's own matches.
+
+For every pair of an unposed collection, the base matcher's matches go through OpenCV's F
+RANSAC; a pair is accepted as supervision with at least ``min_matches`` matches and
+``min_inliers`` inliers (paper: 100 and 20). The supervision h5 holds one group per pair key
+(``io.h5.names_to_pair``) with ``F`` [3, 3] float64 (x1ᵀ F x0 = 0 in original-image pixels,
+hloc convention) and attributes ``num_matches``, ``num_inliers``, ``accepted``. Rejected pairs
+are stored too, so a resumed run skips them. Under torchrun each rank matches its share of the
+pairs into its own shard file; rank 0 merges the shards.
+"""
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from .. import logger
+from ..io.h5 import names_to_pair, open_h5, write_h5
+from ..io.pairs import parse_pairs, unique_unordered
+from ..matching import match_image_pair, read_image
+from ..models import get_conf, load_model
+from . import distributed
+
+confs = {
+    "paper": {"ransac_threshold": 0.5, "ransac_confidence": 0.99999, "min_matches": 100, "min_inliers": 20,
+              "flush_every": 100},
+}
+
+
+def estimate_fundamental(kpts0, kpts1, threshold=0.5, confidence=0.99999):
+    """(F [3, 3] or None, inlier count) from matches [M, 2] with OpenCV's RANSAC."""
+    if len(kpts0) < 8:
+        return None, 0
+    F, mask = cv2.findFundamentalMat(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64),
+                                     cv2.FM_RANSAC, threshold, confidence)
+    if F is None or F.shape != (3, 3):
+        return None, 0
+    return F, int(mask.sum())
+
+
+def read_supervision(path, accepted_only=True):
+    """{(name0, name1): F [3, 3]} from a supervision file (pair names from the group attributes)."""
+    supervision = {}
+    with open_h5(path) as hfile:
+        for key0 in hfile:
+            for key1 in hfile[key0]:
+                group = hfile[key0][key1]
+                if accepted_only and not group.attrs["accepted"]:
+                    continue
+                supervision[(group.attrs["name0"], group.attrs["name1"])] = group["F"][()]
+    return supervision
+
+
+def _done_pairs(path):
+    if not Path(path).exists():
+        return set()
+    with h5py.File(path, "r") as hfile:
+        return {f"{k0}/{k1}" for k0 in hfile for k1 in hfile[k0]}
+
+
+def _flush(path, results):
+    with write_h5(path) as hfile:
+        for (name0, name1), (F, num_matches, num_inliers, accepted) in results.items():
+            key = names_to_pair(name0, name1)
+            if key in hfile:
+                del hfile[key]
+            group = hfile.create_group(key)
+            group.create_dataset("F", data=np.zeros((3, 3)) if F is None else F.astype(np.float64))
+            group.attrs.update({"name0": name0, "name1": name1, "num_matches": num_matches,
+                                "num_inliers": num_inliers, "accepted": accepted})
+    results.clear()
+
+
+def _merge(output, shards):
+    if not shards:
+        return
+    with write_h5(output) as merged:
+        for shard in shards:
+            with h5py.File(shard, "r") as part:
+                for key0 in part:
+                    for key1 in part[key0]:
+                        key = f"{key0}/{key1}"
+                        if key in merged:
+                            del merged[key]
+                        part.copy(part[key], merged.require_group(key0), name=key1)
+    for shard in shards:
+        shard.unlink(missing_ok=True)
+
+
+def main(conf, matcher_conf, image_dir, pairs, output, weights=None, device=None):
+    """Write (or complete) the supervision file ``output`` for ``pairs``; returns its path.
+
+    conf: a name of ``confs`` or a dict of its keys; matcher_conf: a matcher conf name or dict.
+    """
+    conf = {**confs["paper"], **(confs[conf] if isinstance(conf, str) else conf)}
+    output = Path(output)
+    rank, world_size, device = distributed.setup(device)
+    if distributed.is_main():  # shards left by a crashed run, whatever its world size
+        _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))
+    distributed.barrier()
+    shard = output.with_name(f"{output.name}.rank{rank}")
+    done = _done_pairs(output)
+    todo = [p for p in unique_unordered(parse_pairs(pairs)) if names_to_pair(*p) not in done][rank::world_size]
+    matcher_conf = get_conf(matcher_conf, weights=weights)
+    model = load_model(matcher_conf["model"], device) if todo else None
+    grayscale = matcher_conf["preprocessing"].get("grayscale", True)
+
+    results, accepted = {}, 0
+    for name0, name1 in tqdm(todo, desc=f"bootstrap rank {rank}", unit="pair", disable=not todo):
+        kpts0, kpts1, _ = match_image_pair(model, read_image(Path(image_dir) / name0, grayscale),
+                                           read_image(Path(image_dir) / name1, grayscale),
+                                           matcher_conf["preprocessing"])
+        F, num_inliers = estimate_fundamental(kpts0, kpts1, conf["ransac_threshold"], conf["ransac_confidence"])
+        ok = F is not None and len(kpts0) >= conf["min_matches"] and num_inliers >= conf["min_inliers"]
+        accepted += ok
+        results[(name0, name1)] = (F, len(kpts0), num_inliers, ok)
+        if len(results) >= conf["flush_every"]:
+            _flush(shard, results)
+    if results:
+        _flush(shard, results)
+    distributed.barrier()
+    if distributed.is_main():
+        _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))
+        logger.info("Bootstrap: %d new pairs on rank 0 (%d accepted); supervision in %s", len(todo), accepted, output)
+    distributed.barrier()
+    return output
