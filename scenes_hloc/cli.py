@@ -18,6 +18,22 @@ def _synth(args):
     print(f"Wrote the synthetic collection to {output}")
 
 
+def _finetune(args):
+    from .training import trainer
+    final = trainer.main(args.config, resume=args.resume, device=args.device)
+    print(f"Fine-tuned weights: {final}")
+
+
+def _bootstrap(args):
+    from .training import bootstrap
+    conf = {**bootstrap.confs["paper"], **{k: v for k, v in (("ransac_threshold", args.ransac_threshold),
+                                                                ("min_matches", args.min_matches),
+                                                                ("min_inliers", args.min_inliers)) if v is not None}}
+    output = bootstrap.main(conf, args.conf, args.images, args.pairs, args.output, weights=args.weights,
+                            device=args.device)
+    print(f"Supervision written to {output}")
+
+
 def build_parser():
     from .models import confs
     parser = argparse.ArgumentParser(
@@ -52,6 +68,31 @@ def build_parser():
     synth.add_argument("--num-images", type=int, help="override the config's number of images")
     synth.add_argument("--seed", type=int, help="override the config's seed")
     synth.set_defaults(run=_synth)
+
+    finetune = commands.add_parser(
+        "finetune", help="SCENES fine-tuning (or pre-training) from a YAML config; runs under torchrun too",
+        description="Train a matcher with the epipolar losses (pose / bootstrap supervision) and/or the original "
+                    "correspondence losses (depth), as the config says. Under `torchrun --nproc_per_node K` "
+                    "it trains with DistributedDataParallel.")
+    finetune.add_argument("--config", type=Path, required=True, help="training config, e.g. configs/euroc_pose.yaml")
+    finetune.add_argument("--resume", action="store_true", help="continue from the output folder's last.pt")
+    finetune.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    finetune.set_defaults(run=_finetune)
+
+    boot = commands.add_parser(
+        "bootstrap", help="fundamental matrices from a base matcher's matches (supervision without poses)",
+        description="Match every pair with a base matcher, estimate F by RANSAC and write the supervision h5 "
+                    "(resumable; shards over ranks under torchrun).")
+    boot.add_argument("--images", type=Path, required=True, help="image folder")
+    boot.add_argument("--pairs", type=Path, required=True, help="hloc pairs file")
+    boot.add_argument("--conf", choices=sorted(confs), required=True, help="base matcher conf")
+    boot.add_argument("--weights", type=Path, help="checkpoint of the base matcher")
+    boot.add_argument("--output", type=Path, required=True, help="supervision h5")
+    boot.add_argument("--ransac-threshold", type=float, help="F RANSAC threshold in pixels (default 0.5)")
+    boot.add_argument("--min-matches", type=int, help="keep pairs with at least this many matches (default 100)")
+    boot.add_argument("--min-inliers", type=int, help="keep pairs with at least this many inliers (default 20)")
+    boot.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    boot.set_defaults(run=_bootstrap)
     return parser
 
 

@@ -1,6 +1,10 @@
-"""Small analytic two-view scenes for tests: random 3D points seen by two pinhole cameras."""
+"""Test scenes: analytic two-view point sets, and shrunk configs of the synthetic renderer."""
+from pathlib import Path
+
 import cv2
 import numpy as np
+import yaml
+
 
 
 def random_pose(rng, max_angle=15.0, baseline=1.0):
@@ -32,3 +36,22 @@ def two_view_scene(seed=0, num_points=400, width=640, height=480):
     points = points[visible][:num_points]
     kpts = [project(points, K, R, t)[0] for K, R, t in cameras]
     return points, cameras, kpts[0], kpts[1]
+
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def small_config(name, scale=4, num_images=16, **overrides):
+    """A domain config shrunk by ``scale`` (160x120 by default) and to ``num_images``.
+
+    Longer steps keep the pairs' overlaps spanning the range with so few images; the overlap grid
+    shrinks with the images, to keep the 640x480 default's number of samples.
+    """
+    conf = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+    width, height = conf["image_size"]
+    conf.update(image_size=[width // scale, height // scale], focal=conf["focal"] / scale, num_images=num_images,
+                test_fraction=0.5, overlap_grid_step=max(1, 8 // scale))
+    conf["motion"]["step"] *= 4
+    for section, values in overrides.items():
+        conf[section].update(values)
+    return conf

@@ -4,10 +4,13 @@ Each item (a dict, batched by the default collate):
 
 - ``image0``, ``image1``: [1, H, W] float in [0, 1] (grayscale network input);
 - ``mask0``, ``mask1``: [H, W] bool, False on padding;
-- ``F``: [3, 3] with x1ᵀ F x0 = 0 in input pixels (from the relative pose, or bootstrapped);
-- ``K0``, ``K1`` [3, 3] and ``T_0to1`` [4, 4] (``pose`` and ``depth`` supervision);
-- ``depth0``, ``depth1``: [H, W] camera z-depth at input resolution (``depth`` supervision);
+- ``F``: [3, 3] with x1ᵀ F x0 = 0 in input pixels (from the relative pose, or bootstrapped), unit norm;
+- ``K0``, ``K1`` [3, 3] and ``T_0to1`` [4, 4] (identity when the collection has no poses);
+- ``depth0``, ``depth1``: [H, W] camera z-depth at input resolution (zeros without ``depth`` supervision);
+- ``epipolar``: bool, supervised by F (``pose`` / ``bootstrap``); ``has_depth``: bool (``depth``);
 - ``scale0``, ``scale1``: [2] original / input pixel size; ``names``: (name0, name1).
+
+Every item carries every key, so datasets of different supervision mix within one batch.
 
 Supervision modes: ``pose`` (F from the collection's COLMAP model), ``bootstrap`` (F from a
 supervision h5 of ``training.bootstrap``), ``depth`` (correspondences from depth + pose: the
@@ -126,6 +129,9 @@ class PairDataset(torch.utils.data.Dataset):
         item = {"image0": torch.from_numpy(image0)[None], "image1": torch.from_numpy(image1)[None],
                 "mask0": torch.from_numpy(mask0), "mask1": torch.from_numpy(mask1),
                 "scale0": torch.from_numpy(scale0), "scale1": torch.from_numpy(scale1), "names": (name0, name1)}
+        K0 = K1 = np.eye(3)
+        T = np.eye(4)
+        depth0, depth1 = np.zeros_like(image0), np.zeros_like(image1)
         if self.supervision == "bootstrap":
             F = fundamental_to_input(self.fundamentals[(name0, name1)], scale0, scale1)
         else:
@@ -137,9 +143,11 @@ class PairDataset(torch.utils.data.Dataset):
                 rng = np.random.default_rng((self.seed, index))
                 R_supervision = perturb_rotation(R_supervision, self.pose_noise_deg, rng)
             F = fundamental_from_pose(*(torch.from_numpy(x) for x in (K0, K1, R_supervision, T[:3, 3]))).numpy()
-            item.update({"K0": torch.from_numpy(K0), "K1": torch.from_numpy(K1), "T_0to1": torch.from_numpy(T)})
             if self.supervision == "depth":
-                item["depth0"] = torch.from_numpy(self._depth(name0, size0, image0.shape))
-                item["depth1"] = torch.from_numpy(self._depth(name1, size1, image1.shape))
-        item["F"] = torch.from_numpy(F / np.linalg.norm(F))
+                depth0 = self._depth(name0, size0, image0.shape)
+                depth1 = self._depth(name1, size1, image1.shape)
+        item.update({"K0": torch.from_numpy(K0), "K1": torch.from_numpy(K1), "T_0to1": torch.from_numpy(T),
+                     "depth0": torch.from_numpy(depth0), "depth1": torch.from_numpy(depth1),
+                     "F": torch.from_numpy(F / np.linalg.norm(F)),
+                     "epipolar": self.supervision in ("pose", "bootstrap"), "has_depth": self.supervision == "depth"})
         return item

@@ -79,12 +79,12 @@ def _projected_bbox(quad, K, R, t, width, height, near=1e-3):
 def rasterise(quads, K, R, t, width, height):
     """Nearest visible quad per pixel centre.
 
-    Returns quad index [H, W] (int32, -1 = no surface), plane coordinates a, b [H, W] (metres)
+    Returns quad index [H, W] (int16, -1 = no surface), plane coordinates a, b [H, W] (metres)
     and inverse depth [H, W] (float64, 0 = no surface).
     """
     centre = -R.T @ t
     inverse_depth = np.zeros((height, width))
-    quad_index = np.full((height, width), -1, dtype=np.int32)
+    quad_index = np.full((height, width), -1, dtype=np.int16)  # int16: argsort uses radix sort
     coord_a = np.zeros((height, width))
     coord_b = np.zeros((height, width))
     for index, quad in enumerate(quads):
@@ -135,17 +135,19 @@ def shade(quads, pyramids, texels_per_metre, K, R, t, quad_index, coord_a, coord
         pixels = order[bounds[index]:bounds[index + 1]]
         if len(pixels) == 0:
             continue
-        G = _pixel_to_plane(quad, K, R, t)
-        u, v = (pixels % width).astype(np.float64), (pixels // width).astype(np.float64)
-        a, b, w = coord_a.ravel()[pixels], coord_b.ravel()[pixels], inverse_depth.ravel()[pixels]
-        # Texels per pixel along each image axis, from the Jacobian of the pixel-to-plane homography.
-        da_du, da_dv = (G[0, 0] - a * G[2, 0]) / w, (G[0, 1] - a * G[2, 1]) / w
-        db_du, db_dv = (G[1, 0] - b * G[2, 0]) / w, (G[1, 1] - b * G[2, 1]) / w
-        footprint = texels_per_metre * np.maximum(np.hypot(da_du, db_du), np.hypot(da_dv, db_dv))
+        G = _pixel_to_plane(quad, K, R, t).astype(np.float32)
+        # float32 is ample here: texture coordinates need ~1e-3 texel, the mip level far less.
+        a = coord_a.ravel()[pixels].astype(np.float32)
+        b = coord_b.ravel()[pixels].astype(np.float32)
+        w = inverse_depth.ravel()[pixels].astype(np.float32)
+        # Squared texels per pixel along each image axis, from the Jacobian of the pixel-to-plane homography.
+        along_u = (G[0, 0] - a * G[2, 0]) ** 2 + (G[1, 0] - b * G[2, 0]) ** 2
+        along_v = (G[0, 1] - a * G[2, 1]) ** 2 + (G[1, 1] - b * G[2, 1]) ** 2
+        footprint2 = np.maximum(along_u, along_v) * (texels_per_metre ** 2) / (w * w)
         levels = pyramids[quad.texture]
-        lod = np.clip(np.log2(np.maximum(footprint, 1e-12)), 0, len(levels) - 1)
-        lower = np.minimum(lod.astype(np.int64), max(len(levels) - 2, 0))
-        fraction = (lod - lower).astype(np.float32)[:, None]
+        lod = np.clip(0.5 * np.log2(np.maximum(footprint2, 1e-24)), 0, len(levels) - 1)
+        lower = np.minimum(lod.astype(np.int16), max(len(levels) - 2, 0))
+        fraction = (lod - lower)[:, None]
         colour = np.zeros((len(pixels), 3), dtype=np.float32)
         for level in np.unique(lower):
             sel = lower == level

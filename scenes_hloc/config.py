@@ -1,0 +1,52 @@
+"""YAML configs merged over defaults in code, with errors that name the file and the key."""
+import copy
+from pathlib import Path
+
+import yaml
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def load_yaml(path):
+    """A mapping from a YAML file; anything else is a ConfigError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"Config file {path} does not exist.")
+    try:
+        content = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML ({error}).") from error
+    if not isinstance(content, dict):
+        raise ConfigError(f"{path}: expected a mapping of config keys, got {type(content).__name__}.")
+    return content
+
+
+def merge(defaults, overrides, source="config", open_keys=()):
+    """A deep copy of ``defaults`` with ``overrides`` merged in recursively.
+
+    Unknown keys raise a ConfigError naming ``source`` and the dotted key, so a misspelt option
+    fails loudly. Sections listed in ``open_keys`` (dotted paths) accept any keys.
+    """
+    return _merge(defaults, overrides or {}, source, "", set(open_keys))
+
+
+def _merge(defaults, overrides, source, prefix, open_keys):
+    merged = copy.deepcopy(defaults)
+    for key, value in overrides.items():
+        dotted = f"{prefix}{key}"
+        if key not in merged and prefix.rstrip(".") not in open_keys:
+            raise ConfigError(f"{source}: unknown config key '{dotted}'; expected one of: {', '.join(sorted(merged))}.")
+        if isinstance(merged.get(key), dict) and isinstance(value, dict):
+            merged[key] = _merge(merged[key], value, source, dotted + ".", open_keys)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def load(config, defaults, open_keys=()):
+    """A config (YAML path or dict) merged over ``defaults``."""
+    if isinstance(config, dict):
+        return merge(defaults, config, "config dict", open_keys)
+    return merge(defaults, load_yaml(config), str(config), open_keys)

@@ -1,0 +1,1 @@
+"""Synthetic posed scenes for training and evaluating matchers."""
