@@ -17,12 +17,30 @@ import torch
 # model name -> module defining exactly one matcher class named ``Matcher``
 MODEL_MODULES = {
     "sift": "scenes_hloc.models.sift",
+    "matchformer": "scenes_hloc.models.matchformer",
 }
 
 confs = {
     "sift": {
         "model": {"name": "sift", "max_keypoints": 8192, "ratio_threshold": 0.8},
         "preprocessing": {"grayscale": True, "resize_max": 1600},
+    },
+    # MatchFormer: official weights from the README's Google-Drive folder, passed as model.weights
+    "matchformer_lite_la": {
+        "model": {"name": "matchformer", "variant": "lite_la", "weights": None},
+        "preprocessing": {"grayscale": True, "resize_max": 1024},
+    },
+    "matchformer_large_la": {
+        "model": {"name": "matchformer", "variant": "large_la", "weights": None},
+        "preprocessing": {"grayscale": True, "resize_max": 1024},
+    },
+    "matchformer_lite_sea": {
+        "model": {"name": "matchformer", "variant": "lite_sea", "weights": None},
+        "preprocessing": {"grayscale": True, "resize_max": 1024},
+    },
+    "matchformer_large_sea": {
+        "model": {"name": "matchformer", "variant": "large_sea", "weights": None},
+        "preprocessing": {"grayscale": True, "resize_max": 1024},
     },
 }
 

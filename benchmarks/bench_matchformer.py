@@ -1,0 +1,176 @@
+"""Speed of the MatchFormer variants on one 640x480 pair: exact (fp32) and fast (bf16) mode.
+
+    python benchmarks/bench_matchformer.py [--device cpu] [--threads 2] [--variants lite_la large_la]
+        [--weights-dir DIR] [--runs 3] [--profile]
+
+Prints per variant and mode: parameters, forward FLOPs (torch.utils.flop_counter), median time of
+``--runs`` timed runs after one warm-up, achieved GFLOP/s against a matmul peak measured here (fp32 and
+bf16), peak memory (CUDA: peak allocated; CPU: growth of the peak RSS during one forward, so memory
+the allocator already holds is not counted), and how many exact-mode matches the fast mode
+reproduces within 1 px. torch's flop counter does not count the CPU flash-attention kernel, so SEA
+FLOPs (and GFLOP/s) are underestimates.
+
+Weights: the official files from ``--weights-dir`` when present, else fill rule B of the parity tests
+(tests/matchformer_fill.py; needs shared/parity beside the repo). Under rule B almost no match passes
+the 0.2 threshold at this size, so agreement is measured on all mutual nearest neighbours (threshold 0)
+unless official weights are used.
+"""
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+from scenes_hloc.models import default_device
+from scenes_hloc.models.matchformer import VARIANTS, Matcher
+
+REPO = Path(__file__).resolve().parents[1]
+HEIGHT, WIDTH = 480, 640
+
+
+def synchronize(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def test_pair(device):
+    """scikit-image's bundled 'camera' picture at 640x480 and a copy shifted by (20, 12) px."""
+    from skimage import data
+
+    camera = torch.from_numpy(data.camera()).float()[None, None] / 255
+    big = F.interpolate(camera, size=(WIDTH + 40, WIDTH + 40), mode="bilinear", align_corners=False)
+    image0 = big[..., 40:40 + HEIGHT, 0:WIDTH]
+    image1 = big[..., 52:52 + HEIGHT, 20:20 + WIDTH]
+    return image0.contiguous().to(device), image1.contiguous().to(device)
+
+
+def matmul_peak(device, dtype, size=4096, runs=3):
+    a = torch.randn(size, size, device=device).to(dtype)
+    times = []
+    for _ in range(runs + 1):
+        synchronize(device)
+        start = time.perf_counter()
+        a @ a
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return 2 * size ** 3 / statistics.median(times[1:]) / 1e9
+
+
+def reset_peak_memory(device):
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        return torch.cuda.memory_allocated(device)
+    Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
+    return proc_status_kib("VmRSS") * 1024
+
+
+def peak_memory(device, baseline):
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) - baseline
+    return proc_status_kib("VmHWM") * 1024 - baseline
+
+
+def proc_status_kib(field):
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise KeyError(field)
+
+
+def weights_file(variant, weights_dir, scratch):
+    if weights_dir is not None:
+        path = Path(weights_dir) / VARIANTS[variant]["file"]
+        if path.is_file():
+            return path, "official"
+    sys.path.insert(0, str(REPO / "tests"))
+    from matchformer_fill import rule_b_state_dict
+
+    path = Path(scratch) / f"{variant}.ruleB.ckpt"
+    torch.save(rule_b_state_dict(f"matchformer_{variant}"), path)
+    return path, "rule B"
+
+
+def agreement(exact, fast, tolerance=1.0):
+    """Share of exact-mode matches that fast mode has too, both points within ``tolerance`` px."""
+    if len(exact["scores"]) == 0:
+        return float("nan")
+    if len(fast["scores"]) == 0:
+        return 0.0
+    a = torch.cat([exact["keypoints0"], exact["keypoints1"]], 1).float()
+    b = torch.cat([fast["keypoints0"], fast["keypoints1"]], 1).float()
+    distance = torch.cdist(a[:, None, :2], b[None, :, :2].expand(len(a), -1, -1), p=float("inf"))[:, 0]
+    distance = torch.maximum(distance, torch.cdist(a[:, None, 2:], b[None, :, 2:].expand(len(a), -1, -1),
+                                                   p=float("inf"))[:, 0])
+    return float((distance.min(1).values <= tolerance).float().mean())
+
+
+def time_forward(matcher, pair, device, runs):
+    data = {"image0": pair[0], "image1": pair[1]}
+    matcher(data)  # warm-up
+    times = []
+    for _ in range(runs):
+        synchronize(device)
+        start = time.perf_counter()
+        out = matcher(data)
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    baseline = reset_peak_memory(device)
+    matcher(data)
+    return statistics.median(times), peak_memory(device, baseline), out
+
+
+def count_flops(matcher, pair):
+    with FlopCounterMode(display=False) as counter:
+        matcher({"image0": pair[0], "image1": pair[1]})
+    return counter.get_total_flops()
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default=None, help="cpu / cuda (default: cuda if available)")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (CPU)")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--weights-dir", default=None, help="folder with the official .ckpt files")
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--profile", action="store_true", help="print a torch.profiler table per run")
+    args = parser.parse_args(argv)
+
+    device = default_device(args.device)
+    torch.set_num_threads(args.threads)
+    pair = test_pair(device)
+    peaks = {"fp32": matmul_peak(device, torch.float32), "bf16": matmul_peak(device, torch.bfloat16)}
+    print(f"device {device} ({torch.get_num_threads()} threads), torch {torch.__version__}, pair {WIDTH}x{HEIGHT}; "
+          f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+    header = f"{'variant':<10} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} " \
+             f"{'GFLOP/s':>8} {'% peak':>7} {'+mem MiB':>9} {'matches':>8} {'agree':>6}"
+    print(header)
+    with tempfile.TemporaryDirectory() as scratch:
+        for variant in args.variants:
+            path, kind = weights_file(variant, args.weights_dir, scratch)
+            threshold = 0.2 if kind == "official" else 0.0
+            outputs = {}
+            for mode in ("fp32", "bf16"):
+                matcher = Matcher({"variant": variant, "weights": str(path), "precision": mode,
+                                   "match_threshold": threshold}).to(device)
+                params = sum(p.numel() for p in matcher.parameters())
+                flops = count_flops(matcher, pair)
+                seconds, memory, outputs[mode] = time_forward(matcher, pair, device, args.runs)
+                agree = agreement(outputs["fp32"], outputs[mode]) if mode == "bf16" else 1.0
+                rate = flops / seconds / 1e9
+                print(f"{variant:<10} {kind:<8} {'exact' if mode == 'fp32' else 'fast':<5} {params:>11,} "
+                      f"{flops / 1e9:>7.1f} {seconds:>7.3f} {rate:>8.1f} {100 * rate / peaks[mode]:>6.1f}% "
+                      f"{memory / 2 ** 20:>9.0f} {len(outputs[mode]['scores']):>8} {100 * agree:>5.1f}%", flush=True)
+                if args.profile:
+                    with torch.profiler.profile() as profiler:
+                        matcher({"image0": pair[0], "image1": pair[1]})
+                    print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+
+
+if __name__ == "__main__":
+    main()
