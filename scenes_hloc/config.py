@@ -45,8 +45,32 @@ def _merge(defaults, overrides, source, prefix, open_keys):
     return merged
 
 
+def resolve_bases(path):
+    """The YAML mapping of ``path`` with its ``base`` chain applied (``base``: a file relative to it).
+
+    A config names at most one base; its keys override the base's recursively, so a run variant
+    (an ablation, another dataset) states only what differs.
+    """
+    path = Path(path)
+    content = load_yaml(path)
+    base = content.pop("base", None)
+    if base is None:
+        return content
+    parent = resolve_bases(path.parent / base)
+    return _deep_update(parent, content)
+
+
+def _deep_update(target, overrides):
+    for key, value in overrides.items():
+        if isinstance(target.get(key), dict) and isinstance(value, dict):
+            _deep_update(target[key], value)
+        else:
+            target[key] = copy.deepcopy(value)
+    return target
+
+
 def load(config, defaults, open_keys=()):
-    """A config (YAML path or dict) merged over ``defaults``."""
+    """A config (YAML path, with ``base`` inheritance, or dict) merged over ``defaults``."""
     if isinstance(config, dict):
         return merge(defaults, config, "config dict", open_keys)
-    return merge(defaults, load_yaml(config), str(config), open_keys)
+    return merge(defaults, resolve_bases(config), str(config), open_keys)

@@ -101,3 +101,17 @@ def test_bootstrap_dataset_uses_accepted_pairs_in_either_orientation(indoor_320,
     F = dataset[0]["F"].numpy()
     expected = accepted[(name1, name0)].T
     np.testing.assert_allclose(F, expected / np.linalg.norm(expected), atol=1e-9)
+
+
+def test_bootstrap_shards_over_torchrun_ranks(indoor_320, tmp_path):
+    import os
+    import subprocess
+    import sys
+    output = tmp_path / "sharded.h5"
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29573",
+                    "-m", "scenes_hloc.cli", "bootstrap", "--conf", "sift", "--images", str(indoor_320 / "images"),
+                    "--pairs", str(indoor_320 / "pairs-train.txt"), "--output", str(output), "--min-matches", "30"],
+                   check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+    everything = bootstrap.read_supervision(output, accepted_only=False)
+    assert len(everything) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sharded.h5"]

@@ -92,7 +92,7 @@ class CoarseMatching(nn.Module):
     def forward(self, feat_c0, feat_c1, data, mask_c0=None, mask_c1=None):
         """feat_c0: [N, L, C], feat_c1: [N, S, C] (unscaled); mask_c0: [N, L], mask_c1: [N, S] (True = valid).
 
-        Writes conf_matrix [N, L, S]; b_ids, i_ids, j_ids [M'] (with training pads); gt_mask [M'];
+        Writes conf_matrix [N, L, S] (and, with gradients, log_conf_matrix); b_ids, i_ids, j_ids [M'] (with training pads); gt_mask [M'];
         m_bids, mkpts0_c, mkpts1_c [M, 2] (cell top-left corners in input pixels), mconf [M].
         Similarities and confidences are always computed in float32.
         """
@@ -105,7 +105,10 @@ class CoarseMatching(nn.Module):
                 sim = f0 @ f1.transpose(1, 2)
                 if valid is not None:
                     sim = sim.masked_fill(~valid, MASKED_LOGIT)
-                conf = F.softmax(sim, 1) * F.softmax(sim, 2)
+                # training: log-space confidences keep a gradient where the product underflows
+                log_conf = F.log_softmax(sim, 1) + F.log_softmax(sim, 2)
+                data["log_conf_matrix"] = log_conf
+                conf = log_conf.exp()
             else:
                 conf = dual_softmax_inplace(f0, f1, valid)
         data["conf_matrix"] = conf

@@ -1,0 +1,30 @@
+# SCENES on EuRoC-MAV, MatchFormer-lite (indoor-lite-LA), pose supervision (paper, Table 1).
+# Prepare the collection first:  python -m scenes_hloc.data.euroc  (see README, "Real data")
+# Paper: original training settings except weight decay 0.1 -> 0.01, lr -> 1e-4, batch 64 -> 12.
+# Paths are relative to the working directory.
+seed: 66
+output: outputs/euroc_matchformer_lite_pose
+model:
+  conf: matchformer_lite_la
+  weights: weights/indoor-lite-LA.ckpt
+data:
+  image_size: [640, 480]
+  num_workers: 4
+  train:
+    - {collection: datasets/euroc, pairs: pairs-train.txt, supervision: pose}
+  eval: {collection: datasets/euroc, pairs: pairs-test.txt, max_pairs: 200, epi_threshold: 5.0e-4}
+loss:
+  coarse_loss: bce
+  fine_loss: linear
+  lambda: 0.5
+  theta: 1.4142135623730951
+optim:
+  lr: 1.0e-4
+  weight_decay: 0.01
+  batch_size: 12
+  warmup_steps: 400
+  warmup_start: 0.1
+  grad_clip: 0.5
+  steps: 20000
+  precision: bf16
+schedule: {checkpoint_every: 500, log_every: 20, eval_every: 2000}

@@ -1,0 +1,399 @@
+"""SCENES fine-tuning (and pre-training): ``scenes-hloc finetune --config configs/X.yaml``.
+
+One loop serves every supervision mode. Each batch mixes pairs of the configured datasets by
+their weights; per sample, F-supervised pairs (``pose`` / ``bootstrap``) get the epipolar losses
+``(1 - λ)·coarse + λ·fine`` and ``depth`` pairs the original correspondence losses. Batches are a
+pure function of (seed, step, rank), so a resumed run sees exactly the batches it would have seen.
+Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel.
+"""
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from .. import config as config_io
+from .. import logger
+from ..data.pairs_dataset import PairDataset
+from ..io import atomic_write
+from ..io.pairs import parse_pairs, write_pairs
+from ..losses import correspondence, epipolar
+from ..models import get_conf
+from ..models.checkpoint import load_weights, read_checkpoint
+from ..models.matchformer import ARCH, MatchFormer, network_config, variant_shapes
+from ..viz import plot_curves
+from . import bootstrap, distributed
+
+defaults = {
+    "seed": 0,
+    "output": "outputs/finetune",
+    "model": {
+        "conf": "matchformer_lite_la",  # matcher conf of the architecture (scenes_hloc.models.confs)
+        "weights": None,  # base checkpoint (official or scenes_hloc); None = random init (pre-training)
+        "train_pad_num_gt_min": 200,  # LoFTR's ground-truth pads per batch (depth supervision)
+        "train_coarse_percent": 0.2,
+    },
+    "data": {
+        "image_size": [640, 480],  # every input resized to [W, H] ...
+        "resize_max": None,  # ... or long side scaled to N and padded to N x N
+        "num_workers": 0,
+        "train": [],  # datasets, see DATASET_DEFAULTS
+        "eval": None,  # {"collection", "images", "model", "pairs", "max_pairs", "epi_threshold"}
+    },
+    "loss": {**epipolar.defaults, "correspondence": dict(correspondence.defaults)},
+    "optim": {
+        "lr": 1e-4, "weight_decay": 0.01, "betas": [0.9, 0.999],
+        "warmup_steps": 0, "warmup_start": 0.1,  # linear warm-up from warmup_start·lr
+        "decay": "constant",  # 'constant' or 'cosine' (to 0.1·lr at the last step)
+        "grad_clip": 0.5, "batch_size": 2, "steps": 1000,
+        "precision": "bf16",  # 'bf16' autocast (AMX on CPU, tensor cores on GPU) or 'fp32'
+    },
+    "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0},
+    "bootstrap": dict(bootstrap.confs["paper"]),
+}
+
+DATASET_DEFAULTS = {
+    "collection": None,  # folder with images/, sparse/, depth/, pairs files (the common layout)
+    "images": "images", "model": "sparse", "pairs": "pairs-train.txt",
+    "supervision": "pose",  # 'pose', 'bootstrap' or 'depth'
+    "bootstrap": None,  # supervision h5 (bootstrap), relative to the collection
+    "weight": 1.0,  # share of the batch samples drawn from this dataset
+    "pose_noise_deg": 0.0,  # perturb the supervising rotation (ablation)
+    "max_pairs": None,
+}
+EVAL_DEFAULTS = {"collection": None, "images": "images", "model": "sparse", "pairs": "pairs-test.txt",
+                 "max_pairs": 50, "epi_threshold": 5e-4}
+
+
+def load_config(config):
+    conf = config_io.load(config, defaults)
+    source = config if not isinstance(config, dict) else "config dict"
+    conf["data"]["train"] = [config_io.merge(DATASET_DEFAULTS, d, f"{source}: data.train[{i}]")
+                             for i, d in enumerate(conf["data"]["train"])]
+    if not conf["data"]["train"]:
+        raise config_io.ConfigError(f"{source}: data.train lists no dataset.")
+    if conf["data"]["eval"] is not None:
+        conf["data"]["eval"] = config_io.merge(EVAL_DEFAULTS, conf["data"]["eval"], f"{source}: data.eval")
+    if conf["optim"]["precision"] not in ("bf16", "fp32"):
+        raise config_io.ConfigError(f"{source}: optim.precision must be 'bf16' or 'fp32'.")
+    if not 0 <= conf["loss"]["lambda"] <= 1:
+        raise config_io.ConfigError(f"{source}: loss.lambda must lie in [0, 1].")
+    return conf
+
+
+def _path(collection, value):
+    return None if value is None else Path(collection) / value
+
+
+def build_datasets(conf, bootstrap_files=None):
+    """One PairDataset per configured training dataset (bootstrap files may be overridden)."""
+    size = {"image_size": conf["data"]["image_size"] if conf["data"]["resize_max"] is None else None,
+            "resize_max": conf["data"]["resize_max"]}
+    datasets = []
+    for index, spec in enumerate(conf["data"]["train"]):
+        root = Path(spec["collection"])
+        pairs = parse_pairs(root / spec["pairs"])[:spec["max_pairs"]]
+        supervision_file = (bootstrap_files or {}).get(index) or _path(root, spec["bootstrap"])
+        datasets.append(PairDataset(root / spec["images"], pairs, spec["supervision"],
+                                    model=root / spec["model"] if spec["supervision"] != "bootstrap" else None,
+                                    bootstrap=supervision_file, depth_root=root,
+                                    pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"], **size))
+    return datasets
+
+
+class MixtureBatches(torch.utils.data.Sampler):
+    """Batches of (dataset, index) for steps [start, stop), drawn per (seed, step, rank) by weight."""
+
+    def __init__(self, sizes, weights, batch_size, seed, start, stop, rank=0):
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        self.sizes, self.batch_size, self.seed, self.rank = sizes, batch_size, seed, rank
+        self.probabilities = np.asarray(weights, np.float64) / np.sum(weights)
+        self.start, self.stop = start, stop
+
+    def batch(self, step):
+        rng = np.random.default_rng((self.seed, step, self.rank))
+        datasets = rng.choice(len(self.sizes), size=self.batch_size, p=self.probabilities)
+        return [int(self.offsets[d] + rng.integers(self.sizes[d])) for d in datasets]
+
+    def __iter__(self):
+        return (self.batch(step) for step in range(self.start, self.stop))
+
+    def __len__(self):
+        return self.stop - self.start
+
+
+def build_network(conf):
+    """The raw MatchFormer network of the conf's variant, with base weights if given."""
+    matcher = get_conf(conf["model"]["conf"])["model"]
+    if matcher["name"] != ARCH:
+        raise config_io.ConfigError(f"model.conf '{conf['model']['conf']}' is not a MatchFormer conf; "
+                                    "the trainer supports the MatchFormer variants.")
+    net_conf = network_config(matcher["variant"], matcher.get("match_threshold", 0.2), matcher.get("border_rm", 0))
+    net_conf["coarse"].update(train_pad_num_gt_min=conf["model"]["train_pad_num_gt_min"],
+                              train_coarse_percent=conf["model"]["train_coarse_percent"])
+    network = MatchFormer(net_conf)
+    if conf["model"]["weights"]:
+        load_weights(network, conf["model"]["weights"], ARCH, matcher["variant"], candidates=variant_shapes())
+    return network, matcher["variant"]
+
+
+def _schedule(conf):
+    optim, steps = conf["optim"], conf["optim"]["steps"]
+
+    def factor(step):
+        if step < optim["warmup_steps"]:
+            return optim["warmup_start"] + (1 - optim["warmup_start"]) * step / optim["warmup_steps"]
+        if optim["decay"] == "cosine":
+            progress = (step - optim["warmup_steps"]) / max(1, steps - optim["warmup_steps"])
+            return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+        return 1.0
+    return factor
+
+
+def coarse_masks(batch, hw_c):
+    """Pixel validity masks [N, H, W] -> coarse [N, Hc, Wc] (nearest), or None without padding."""
+    if bool(batch["mask0"].all()) and bool(batch["mask1"].all()):
+        return None
+    return [F.interpolate(batch[k][:, None].float(), size=tuple(hw_c), mode="nearest")[:, 0].bool()
+            for k in ("mask0", "mask1")]
+
+
+def training_loss(network, batch, loss_conf, autocast):
+    """Forward one batch (under ``autocast``) and return (loss, {term: value}) for its mix of supervisions.
+
+    The losses themselves run in float32: the epipolar distances need the precision.
+    """
+    data = {"image0": batch["image0"], "image1": batch["image1"]}
+    hw_c = (batch["image0"].shape[2] // 8, batch["image0"].shape[3] // 8)
+    masks = coarse_masks(batch, hw_c)
+    if masks is not None:
+        data["mask0"], data["mask1"] = masks
+    has_depth = batch["has_depth"].bool()
+    if has_depth.any():
+        depth_data = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "has_depth")}
+        depth_data.update(hw0_c=hw_c, hw1_c=hw_c)
+        correspondence.coarse_ground_truth(depth_data, loss_conf["correspondence"]["depth_tolerance"])
+        data.update({k: v for k, v in depth_data.items() if k.startswith("spv_") or k == "conf_matrix_gt"})
+    with autocast:
+        network(data)
+
+    terms, total = {}, 0.0
+    epipolar_rows = batch["epipolar"].bool()
+    if epipolar_rows.any():
+        cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
+        Fm = batch["F"].to(data["conf_matrix"].dtype)
+        mask1 = data["mask1"].flatten(1) if "mask1" in data else None
+        on_line = epipolar.epipolar_cell_mask(Fm, hw_c, hw_c, cell, cell, loss_conf["theta"], mask1)
+        if "mask0" in data:
+            on_line &= data["mask0"].flatten(1)[:, :, None]
+        target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
+        rows &= epipolar_rows[:, None]
+        coarse = epipolar.coarse_epipolar_loss(data["conf_matrix"], target, rows, loss_conf)
+        predicted = epipolar_rows[data["m_bids"]]
+        fine = epipolar.fine_epipolar_loss(data["mkpts0_f"][predicted], data["mkpts1_f"][predicted], Fm,
+                                           data["m_bids"][predicted], loss_conf)
+        total = total + epipolar.combine(coarse, fine, loss_conf["lambda"])
+        terms.update(coarse_epipolar=coarse.detach(), fine_epipolar=fine.detach())
+    if has_depth.any():
+        depth_loss, depth_terms = correspondence.total_loss(data, loss_conf["correspondence"])
+        total = total + depth_loss
+        terms.update(depth_terms)
+    terms["matches"] = torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))
+    return total, terms
+
+
+class TrainingObjective(torch.nn.Module):
+    """network + losses as one module, so DDP sees the loss as the forward output and finds the
+    parameters a batch leaves unused (e.g. the fine head when no coarse match was made)."""
+
+    def __init__(self, network, loss_conf, autocast):
+        super().__init__()
+        self.network, self.loss_conf, self.autocast = network, loss_conf, autocast
+
+    def forward(self, batch):
+        return training_loss(self.network, batch, self.loss_conf, self.autocast)
+
+
+def _checkpoint_payload(network, variant, conf, optimizer, scheduler, step):
+    return {"format": "scenes_hloc", "format_version": 1, "arch": ARCH, "variant": variant,
+            "model": {k: v.detach().cpu() for k, v in network.state_dict().items()},
+            "config": {"matcher_conf": conf["model"]["conf"]}, "meta": {"step": step, "seed": conf["seed"]},
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "rng": torch.get_rng_state()}
+
+
+def save_training_state(path, payload):
+    with atomic_write(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def evaluate_checkpoint(conf, checkpoint, step, output):
+    """Relative-pose benchmark of a checkpoint on the eval split (subset of ``max_pairs`` pairs)."""
+    from .. import evaluate
+    spec = conf["data"]["eval"]
+    root = Path(spec["collection"])
+    pairs_file = output / "eval-pairs.txt"
+    if not pairs_file.exists():
+        write_pairs(pairs_file, parse_pairs(root / spec["pairs"])[:spec["max_pairs"]])
+    return evaluate.main(root / spec["images"], root / spec["model"], pairs_file, conf=conf["model"]["conf"],
+                         weights=checkpoint, epi_threshold=spec["epi_threshold"],
+                         output=output / "eval" / f"step{step:06d}.json")
+
+
+def _read_log(path):
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def plot_log(output):
+    """curves-loss.png and (with evaluations) curves-eval.png from the JSONL log."""
+    records = _read_log(output / "log.jsonl")
+    train = [r for r in records if r["kind"] == "train"]
+    keys = [k for k in ("loss", "coarse_epipolar", "fine_epipolar", "coarse_gt", "fine_gt") if any(k in r for r in train)]
+    if train:
+        # a term is absent from steps whose batch had no sample of its supervision
+        plot_curves(output / "curves-loss.png",
+                    {k: ([r["step"] for r in train], [r.get(k, math.nan) for r in train]) for k in keys},
+                    title="training losses", log_y=True)
+    evals = [r for r in records if r["kind"] == "eval"]
+    if evals:
+        plot_curves(output / "curves-eval.png",
+                    {k: ([r["step"] for r in evals], [r[k] for r in evals]) for k in ("auc@5", "auc@10", "auc@20", "precision")},
+                    title="evaluation (%)")
+
+
+def main(config, resume=False, device=None):
+    """Train as ``config`` says; returns the path of the final checkpoint (``model.pt``)."""
+    conf = load_config(config)
+    rank, world_size, device = distributed.setup(device)
+    output = Path(conf["output"])
+    output.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(conf["seed"] + rank)
+    network, variant = build_network(conf)
+    network.to(device).train()
+    optimizer = torch.optim.AdamW(network.parameters(), lr=conf["optim"]["lr"], betas=tuple(conf["optim"]["betas"]),
+                                  weight_decay=conf["optim"]["weight_decay"])
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(conf))
+    last, start = output / "last.pt", 0
+    bootstrap_files = {}
+    if resume and last.exists():
+        state, header = read_checkpoint(last)
+        network.load_state_dict(state)
+        optimizer.load_state_dict(header["optimizer"])
+        scheduler.load_state_dict(header["scheduler"])
+        torch.set_rng_state(header["rng"])
+        start = header["meta"]["step"]
+        bootstrap_files = {int(k): v for k, v in header["meta"].get("bootstrap_files", {}).items()}
+        logger.info("Resumed from %s at step %d", last, start)
+    elif resume:
+        logger.info("No checkpoint in %s: starting from scratch", output)
+    if distributed.is_main():
+        with atomic_write(output / "config.json") as tmp:
+            tmp.write_text(json.dumps(conf, indent=1, default=str))
+
+    steps = conf["optim"]["steps"]
+    log_path = output / "log.jsonl"
+    if distributed.is_main() and start == 0 and log_path.exists():
+        log_path.unlink()
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=conf["optim"]["precision"] == "bf16")
+    objective = TrainingObjective(network, conf["loss"], autocast)
+    if world_size > 1:
+        objective = DistributedDataParallel(objective, find_unused_parameters=True)
+    step = start
+    while step < steps:
+        datasets = build_datasets(conf, bootstrap_files)
+        stop = steps
+        if conf["schedule"]["bootstrap_every"]:
+            stop = min(steps, (step // conf["schedule"]["bootstrap_every"] + 1) * conf["schedule"]["bootstrap_every"])
+        sampler = MixtureBatches([len(d) for d in datasets], [s["weight"] for s in conf["data"]["train"]],
+                                 conf["optim"]["batch_size"], conf["seed"], step, stop, rank)
+        loader = torch.utils.data.DataLoader(torch.utils.data.ConcatDataset(datasets), batch_sampler=sampler,
+                                             num_workers=conf["data"]["num_workers"],
+                                             # its own generator: creating the iterator must not consume the
+                                             # global RNG, or a resumed run would diverge from an uninterrupted one
+                                             generator=torch.Generator().manual_seed(conf["seed"] + step))
+        progress = tqdm(loader, total=len(sampler), initial=0, desc=f"train {step}->{stop}", disable=not distributed.is_main())
+        tic = time.perf_counter()
+        for batch in progress:
+            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+            for key in ("F", "K0", "K1", "T_0to1"):
+                batch[key] = batch[key].float()
+            loss, terms = objective(batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), conf["optim"]["grad_clip"])
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            if distributed.is_main() and (step % conf["schedule"]["log_every"] == 0 or step == stop):
+                elapsed, tic = time.perf_counter() - tic, time.perf_counter()
+                record = {"kind": "train", "step": step, "loss": loss.item(), "lr": scheduler.get_last_lr()[0],
+                          "grad_norm": float(grad_norm), "pairs_per_s": conf["optim"]["batch_size"] * world_size
+                          * min(conf["schedule"]["log_every"], step - start) / elapsed,
+                          **{k: float(v) for k, v in terms.items()}}
+                with open(log_path, "a") as log:
+                    log.write(json.dumps(record) + "\n")
+                progress.set_postfix(loss=f"{record['loss']:.3f}", matches=f"{record['matches']:.0f}")
+            if step % conf["schedule"]["checkpoint_every"] == 0 or step == stop:
+                _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size)
+        if conf["schedule"]["bootstrap_every"] and step < steps:
+            bootstrap_files = refresh_bootstrap(conf, output / "last.pt", step, output)
+            _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size)
+    final = output / "model.pt"
+    if distributed.is_main():
+        payload = _checkpoint_payload(network, variant, conf, optimizer, scheduler, step)
+        save_training_state(final, {k: payload[k] for k in ("format", "format_version", "arch", "variant", "model",
+                                                            "config", "meta")})
+        plot_log(output)
+        logger.info("Final weights in %s", final)
+    distributed.barrier()
+    return final
+
+
+def parameters_in_sync(network, world_size):
+    """True when every rank holds the same parameters (max over ranks of |checksum - rank 0's|)."""
+    if world_size == 1:
+        return True
+    checksum = torch.stack([p.detach().double().sum() for p in network.parameters()]).cpu()
+    reference = checksum.clone()
+    torch.distributed.broadcast(reference, 0)
+    difference = (checksum - reference).abs().max()
+    torch.distributed.all_reduce(difference, op=torch.distributed.ReduceOp.MAX)
+    return bool(difference == 0)
+
+
+def _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size):
+    in_sync = parameters_in_sync(network, world_size)
+    if not distributed.is_main():
+        return
+    payload = _checkpoint_payload(network, variant, conf, optimizer, scheduler, step)
+    payload["meta"]["bootstrap_files"] = {str(k): str(v) for k, v in bootstrap_files.items()}
+    save_training_state(output / "last.pt", payload)
+    record = {"kind": "checkpoint", "step": step, "ranks_in_sync": in_sync, "world_size": world_size}
+    every = conf["schedule"]["eval_every"]
+    with open(output / "log.jsonl", "a") as log:
+        log.write(json.dumps(record) + "\n")
+        if conf["data"]["eval"] is not None and every and (step % every == 0 or step == conf["optim"]["steps"]):
+            results = evaluate_checkpoint(conf, output / "last.pt", step, output)
+            log.write(json.dumps({"kind": "eval", "step": step, **{k: v for k, v in results.items() if k != "pairs"}})
+                      + "\n")
+    plot_log(output)
+
+
+def refresh_bootstrap(conf, checkpoint, step, output):
+    """Iterative bootstrapping: re-estimate F of every bootstrap dataset with the current model."""
+    files = {}
+    for index, spec in enumerate(conf["data"]["train"]):
+        if spec["supervision"] != "bootstrap":
+            continue
+        root = Path(spec["collection"])
+        files[index] = bootstrap.main(conf["bootstrap"], conf["model"]["conf"], root / spec["images"],
+                                      root / spec["pairs"], output / f"bootstrap-{index}-step{step:06d}.h5",
+                                      weights=checkpoint)
+    return files

@@ -1,0 +1,121 @@
+"""Fine-tuning: mixed supervision, checkpoints, exact resume, torchrun, and the loss options."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from scenes_hloc.config import ConfigError
+from scenes_hloc.data.pairs_dataset import PairDataset
+from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.models import get_conf, load_model
+from scenes_hloc.models.checkpoint import read_checkpoint
+from scenes_hloc.training import trainer
+
+
+def _config(collection, output, steps=4, **overrides):
+    conf = {"output": str(output), "model": {"train_pad_num_gt_min": 20},
+            "data": {"image_size": [160, 128], "train": [
+                {"collection": str(collection), "supervision": "pose", "weight": 1.0},
+                {"collection": str(collection), "supervision": "depth", "weight": 1.0}]},
+            "optim": {"steps": steps, "batch_size": 2}, "schedule": {"checkpoint_every": 2, "log_every": 1}}
+    for section, values in overrides.items():
+        conf[section].update(values)
+    return conf
+
+
+def _log(output):
+    return [json.loads(line) for line in (output / "log.jsonl").read_text().splitlines()]
+
+
+def test_mixed_supervision_run_writes_checkpoints_logs_curves_and_evaluates(indoor_320, tmp_path):
+    output = tmp_path / "run"
+    conf = _config(indoor_320, output, data={"eval": {"collection": str(indoor_320), "max_pairs": 3}},
+                   schedule={"eval_every": 4})
+    final = trainer.main(conf)
+    records = _log(output)
+    train = [r for r in records if r["kind"] == "train"]
+    assert [r["step"] for r in train] == [1, 2, 3, 4]
+    assert any("coarse_epipolar" in r for r in train) and any("coarse_gt" in r for r in train)
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in train)
+    assert [r["step"] for r in records if r["kind"] == "checkpoint"] == [2, 4]
+    evaluation = [r for r in records if r["kind"] == "eval"]
+    assert len(evaluation) == 1 and evaluation[0]["n_pairs"] == 3
+    for name in ("curves-loss.png", "curves-eval.png", "last.pt", "model.pt", "config.json"):
+        assert (output / name).exists(), name
+    _, header = read_checkpoint(final)
+    assert header["arch"] == "matchformer" and header["meta"]["step"] == 4 and "optimizer" not in header
+    matcher = load_model(get_conf("matchformer_lite_la", weights=str(final))["model"], "cpu")
+    assert matcher.checkpoint_header["meta"]["step"] == 4
+
+
+def test_resume_continues_exactly_where_the_run_stopped(indoor_320, tmp_path):
+    straight = trainer.main(_config(indoor_320, tmp_path / "straight", steps=4))
+    interrupted = tmp_path / "interrupted"
+    trainer.main(_config(indoor_320, interrupted, steps=2))  # as if it had crashed after step 2
+    resumed = trainer.main(_config(indoor_320, interrupted, steps=4), resume=True)
+    state_straight, _ = read_checkpoint(straight)
+    state_resumed, _ = read_checkpoint(resumed)
+    for key, value in state_straight.items():
+        assert torch.equal(value, state_resumed[key]), key
+    assert [r["step"] for r in _log(interrupted) if r["kind"] == "train"] == [1, 2, 3, 4]
+
+
+def test_torchrun_trains_two_cpu_ranks_in_sync(indoor_320, tmp_path):
+    output = tmp_path / "ddp"
+    config = tmp_path / "ddp.json"
+    config.write_text(json.dumps(_config(indoor_320, output, steps=2, optim={"batch_size": 1})))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29571",
+                    "-m", "scenes_hloc.cli", "finetune", "--config", str(config)], check=True, env=env, timeout=300)
+    checkpoints = [r for r in _log(output) if r["kind"] == "checkpoint"]
+    assert checkpoints and all(r["ranks_in_sync"] and r["world_size"] == 2 for r in checkpoints)
+    assert (output / "model.pt").exists()
+
+
+def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
+    torch.manual_seed(0)
+    network, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
+    network.train()
+    dataset = PairDataset(indoor_320 / "images", parse_pairs(indoor_320 / "pairs-train.txt")[:2], "pose",
+                          model=indoor_320 / "sparse", image_size=[160, 128])
+    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
+    for key in ("F", "K0", "K1", "T_0to1"):
+        batch[key] = batch[key].float()
+    no_autocast = torch.autocast("cpu", enabled=False)
+    base = {**trainer.defaults["loss"]}
+    coarse_only, terms = trainer.training_loss(network, batch, {**base, "lambda": 0.0}, no_autocast)
+    assert coarse_only.item() == pytest.approx(terms["coarse_epipolar"].item())
+    fine_only, terms = trainer.training_loss(network, batch, {**base, "lambda": 1.0}, no_autocast)
+    assert fine_only.item() == pytest.approx(terms["fine_epipolar"].item())
+    whole_line, terms = trainer.training_loss(network, batch, {**base, "lambda": 0.0, "argmax": False}, no_autocast)
+    assert whole_line.item() > coarse_only.item()  # many positives per row: a harder target
+    whole_line.backward()
+    assert all(torch.isfinite(p.grad).all() for p in network.parameters() if p.grad is not None)
+
+
+def test_config_errors_name_the_file_and_key(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("optim:\n  lr: 1.0e-4\n  lerning_rate: 3\ndata:\n  train: [{collection: x}]\n")
+    with pytest.raises(ConfigError, match=r"run\.yaml: unknown config key 'optim\.lerning_rate'"):
+        trainer.load_config(path)
+    path.write_text("data:\n  train: [{collection: x, supervison: pose}]\n")
+    with pytest.raises(ConfigError, match=r"data\.train\[0\].*'supervison'"):
+        trainer.load_config(path)
+    path.write_text("loss: {lambda: 1.5}\ndata:\n  train: [{collection: x}]\n")
+    with pytest.raises(ConfigError, match="lambda"):
+        trainer.load_config(path)
+
+
+def test_shipped_training_configs_load():
+    from pathlib import Path
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    training = [p for p in configs.rglob("*.yaml") if not p.name.startswith("synth")]
+    assert len(training) >= 11
+    for path in training:
+        conf = trainer.load_config(path)
+        assert conf["optim"]["lr"] == 1e-4 and conf["optim"]["weight_decay"] == 0.01, path
+    ablation = trainer.load_config(configs / "ablations" / "euroc_theta1.yaml")
+    assert ablation["loss"]["theta"] == 1.0 and ablation["data"]["train"][0]["supervision"] == "pose"
