@@ -1,5 +1,5 @@
 # SCENES on EuRoC-MAV, MatchFormer-lite (indoor-lite-LA), pose supervision (paper, Table 1).
-# Prepare the collection first:  python -m scenes_hloc.data.euroc  (see README, "Real data")
+# Prepare the collection first:  scenes-hloc prepare-euroc --root EUROC_ROOT --output datasets/euroc
 # Paper: original training settings except weight decay 0.1 -> 0.01, lr -> 1e-4, batch 64 -> 12.
 # Paths are relative to the working directory.
 seed: 66

@@ -57,13 +57,14 @@ def resolve_bases(path):
     if base is None:
         return content
     parent = resolve_bases(path.parent / base)
-    return _deep_update(parent, content)
+    return deep_update(parent, content)
 
 
-def _deep_update(target, overrides):
+def deep_update(target, overrides):
+    """Merge ``overrides`` into ``target`` recursively, in place, without validation; returns target."""
     for key, value in overrides.items():
         if isinstance(target.get(key), dict) and isinstance(value, dict):
-            _deep_update(target[key], value)
+            deep_update(target[key], value)
         else:
             target[key] = copy.deepcopy(value)
     return target

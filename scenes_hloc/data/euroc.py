@@ -33,7 +33,6 @@ Split by sequence: the paper evaluates on "two held-out sequences of the highest
 from the machine room and one from the indoor room", which the authors' ``test_list.txt`` names as
 MH_05_difficult and V1_03_difficult; every other sequence present is training data.
 """
-import argparse
 import zlib
 from pathlib import Path
 
@@ -347,27 +346,3 @@ def main(root, output_dir, test_sequences=TEST_SEQUENCES, train_sequences=None, 
         "candidates_per_sequence": candidates_per_sequence, "frame_step": frame_step, "grid_step": grid_step,
         "max_gap_s": max_gap_s, "hemispheres": {k: list(v) for k, v in hemispheres.items()}, "seed": seed})
     return output_dir
-
-
-def _optional_int(value):
-    return None if value.lower() == "none" else int(value)
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--root", type=Path, required=True, help="folder of the sequence folders (MH_01_easy, ...)")
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--test_sequences", nargs="+", default=list(TEST_SEQUENCES))
-    parser.add_argument("--train_sequences", nargs="+", help="default: every other sequence found")
-    parser.add_argument("--image_size", type=int, nargs=2, default=[640, 480], metavar=("W", "H"))
-    parser.add_argument("--overlap_range", type=float, nargs=2, default=list(OVERLAP_RANGE), metavar=("LOW", "HIGH"))
-    parser.add_argument("--pairs_per_sequence", type=_optional_int, default=PAIRS_PER_SEQUENCE)
-    parser.add_argument("--candidates_per_sequence", type=_optional_int, default=2_000_000)
-    parser.add_argument("--frame_step", type=int, default=1)
-    parser.add_argument("--grid_step", type=int, default=16)
-    parser.add_argument("--max_gap_s", type=float, default=0.05)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    main(args.root, args.output, args.test_sequences, args.train_sequences, args.image_size, args.overlap_range,
-         args.pairs_per_sequence, args.candidates_per_sequence, args.frame_step, args.grid_step, args.max_gap_s,
-         seed=args.seed)

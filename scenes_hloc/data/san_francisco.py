@@ -37,7 +37,6 @@ defined here: an image folder and a CSV with one row per image and the header
 The test set (598 phone images with the reference poses of Torii et al., pairs chosen by hand) is
 a posed collection of its own and is not produced here.
 """
-import argparse
 import csv
 import shutil
 from collections import Counter
@@ -272,21 +271,3 @@ def main(image_dir, poses_csv, output_dir, longest_side=640, pad_to=640, overlap
         "overlap_range": list(overlap_range), "max_pairs": max_pairs, "max_distance": max_distance,
         "min_distance": min_distance, "grid_step": grid_step, "street_box": list(box), "seed": seed})
     return output_dir
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--image_dir", type=Path, required=True)
-    parser.add_argument("--poses_csv", type=Path, required=True, help="header: " + ",".join(COLUMNS))
-    parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--longest_side", type=int, default=640)
-    parser.add_argument("--overlap_range", type=float, nargs=2, default=list(OVERLAP_RANGE), metavar=("LOW", "HIGH"))
-    parser.add_argument("--max_pairs", type=int, default=MAX_PAIRS)
-    parser.add_argument("--max_distance", type=float, default=50.0)
-    parser.add_argument("--min_distance", type=float, default=1.0)
-    parser.add_argument("--grid_step", type=int, default=16)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    main(args.image_dir, args.poses_csv, args.output, args.longest_side, overlap_range=args.overlap_range,
-         max_pairs=args.max_pairs, max_distance=args.max_distance, min_distance=args.min_distance,
-         grid_step=args.grid_step, seed=args.seed)

@@ -24,6 +24,40 @@ class CheckpointError(RuntimeError):
     pass
 
 
+# Lightning checkpoints carry training metadata (callback states keyed by callback classes, hyper-parameter
+# dicts) whose classes weights_only refuses; only these namespaces are stood in for
+LIGHTNING_MODULES = ("pytorch_lightning.", "lightning.", "lightning_fabric.")
+
+
+class LightningStandIn:
+    """Inert stand-in for a Lightning metadata class: the class itself can serve as a dict key; building an
+    instance yields an empty plain dict (the only type weights_only fills with items)."""
+
+    def __new__(cls, *args, **kwargs):
+        return {}
+
+
+def load_weights_only(path):
+    """torch.load(weights_only=True); Lightning metadata classes are replaced by inert stand-ins."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        first_error = error
+    try:
+        unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+    except Exception:
+        unsafe = []
+    if not unsafe or not all(name.startswith(LIGHTNING_MODULES) for name in unsafe):
+        raise CheckpointError(f"Could not read checkpoint {path} with torch.load(weights_only=True): {first_error}") from first_error
+    stand_ins = [(type(name.rsplit(".", 1)[-1], (LightningStandIn,), {}), name) for name in unsafe]
+    try:
+        with torch.serialization.safe_globals(stand_ins):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise CheckpointError(f"Could not read checkpoint {path} with torch.load(weights_only=True), even with "
+                              f"stand-ins for its Lightning metadata classes {unsafe}: {error}") from error
+
+
 def read_checkpoint(path):
     """(state dict without the ``matcher.`` prefix, header dict) of a checkpoint file.
 
@@ -32,10 +66,7 @@ def read_checkpoint(path):
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"Checkpoint file not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:
-        raise CheckpointError(f"Could not read checkpoint {path} with torch.load(weights_only=True): {error}") from error
+    obj = load_weights_only(path)
     if not isinstance(obj, dict):
         raise CheckpointError(f"Checkpoint {path} holds a {type(obj).__name__}, expected a dict of tensors")
     header = {}
@@ -52,15 +83,19 @@ def read_checkpoint(path):
     return {k[len(OFFICIAL_PREFIX):] if k.startswith(OFFICIAL_PREFIX) else k: v for k, v in state.items()}, header
 
 
-def state_mismatch(expected, state, ignore=()):
+def state_mismatch(expected, state, ignore=(), optional=()):
     """(missing, unexpected, mis-shaped) key lists between a model's ``{key: shape}`` and a state dict.
 
-    Keys containing any substring of ``ignore`` are left out (e.g. constant buffers).
+    Keys containing any substring of ``ignore`` are left out (e.g. constant buffers); keys containing a
+    substring of ``optional`` may be missing from the file (e.g. BatchNorm counters).
     """
     def kept(key):
         return not any(pattern in key for pattern in ignore)
 
-    missing = [k for k in expected if k not in state and kept(k)]
+    def required(key):
+        return kept(key) and not any(pattern in key for pattern in optional)
+
+    missing = [k for k in expected if k not in state and required(k)]
     unexpected = [k for k in state if k not in expected and kept(k)]
     misshaped = [(k, tuple(state[k].shape), tuple(shape)) for k, shape in expected.items()
                  if k in state and kept(k) and tuple(state[k].shape) != tuple(shape)]
@@ -83,12 +118,13 @@ def describe_mismatch(missing, unexpected, misshaped):
     return "\n".join(lines)
 
 
-def load_weights(model, path, arch, variant, candidates=None, ignore=()):
+def load_weights(model, path, arch, variant, candidates=None, ignore=(), optional=()):
     """Load ``path`` into ``model`` strictly; return the checkpoint header.
 
     arch, variant: what the caller built (named in errors). candidates: optional
     ``{variant: {key: shape}}`` of sibling variants, used to say which one a mismatching file fits.
-    ignore: key substrings that may be missing/unexpected (they keep the model's values).
+    ignore: key substrings that may be missing/unexpected (they keep the model's values);
+    optional: key substrings that may be missing (they keep the model's values).
     """
     state, header = read_checkpoint(path)
     if header:
@@ -97,29 +133,56 @@ def load_weights(model, path, arch, variant, candidates=None, ignore=()):
                 f"Checkpoint {path} is a scenes_hloc checkpoint of {header.get('arch')} {header.get('variant')}, "
                 f"but {arch} {variant} was requested; use the conf of its variant.")
     expected = {k: v.shape for k, v in model.state_dict().items()}
-    missing, unexpected, misshaped = state_mismatch(expected, state, ignore)
+    missing, unexpected, misshaped = state_mismatch(expected, state, ignore, optional)
     if missing or unexpected or misshaped:
         message = (f"Checkpoint {path} does not match {arch} {variant} "
                    f"({len(expected)} keys expected, file has {len(state)}):\n"
                    + describe_mismatch(missing, unexpected, misshaped))
         fits = [name for name, shapes in (candidates or {}).items() if name != variant
-                and not any(state_mismatch(shapes, state, ignore))]
+                and not any(state_mismatch(shapes, state, ignore, optional))]
         if fits:
             message += f"\nThe file fits {arch} {' / '.join(fits)} instead."
         raise CheckpointError(message)
-    model.load_state_dict({k: v for k, v in state.items() if k in expected}, strict=not ignore)
+    kept = {k: v for k, v in state.items() if k in expected and not any(pattern in k for pattern in ignore)}
+    model.load_state_dict(kept, strict=not (ignore or optional))
     return header
 
 
-def save_checkpoint(path, model, arch, variant, config=None, meta=None):
-    """Write ``model``'s weights in the package format (atomically: temp file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
+def checkpoint_payload(model, arch, variant, config=None, meta=None):
+    """The package-format dict of ``model``'s weights (callers may add keys, e.g. optimizer state)."""
+    return {
         "format": FORMAT, "format_version": FORMAT_VERSION, "arch": arch, "variant": variant,
         "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "config": config or {}, "meta": meta or {},
     }
+
+
+def save_checkpoint(path, model, arch, variant, config=None, meta=None):
+    """Write ``model``'s weights in the package format (atomically: temp file, then rename)."""
+    write_checkpoint(path, checkpoint_payload(model, arch, variant, config, meta))
+
+
+def write_checkpoint(path, payload):
+    """torch.save ``payload`` to ``path`` atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(path.name + ".tmp")
     torch.save(payload, temporary)
     os.replace(temporary, path)
+
+
+def export_weights(source, destination, half=True):
+    """Weights of a package checkpoint (e.g. a training ``last.pt``) without optimizer state, as shipped.
+
+    With ``half`` floating-point tensors are stored as float16 (inference loads them into float32).
+    """
+    state, header = read_checkpoint(source)
+    if header.get("format") != FORMAT:
+        raise CheckpointError(f"{source} is not a scenes_hloc checkpoint; only those can be exported.")
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    payload = {key: header[key] for key in ("format", "format_version", "arch", "variant", "config", "meta")
+               if key in header}
+    payload["model"] = state
+    write_checkpoint(destination, payload)
+    return Path(destination)

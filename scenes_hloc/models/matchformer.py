@@ -34,8 +34,11 @@ VARIANTS = {
                  "num_heads": [1, 2, 4, 8], "sr_ratios": [8, 4, 2, 1]},
     "large_sea": {"file": "indoor-large-SEA.ckpt", "stem_stride": 2, "attention": "spatial_reduction",
                   "num_heads": [1, 2, 4, 8], "sr_ratios": [4, 2, 2, 1]},
+    # the package's own reduced-width lite-LA, trained here (no official file)
+    "mini_la": {"file": None, "stem_stride": 4, "attention": "linear", "num_heads": [8, 8, 8, 8],
+                "sr_ratios": [1, 1, 1, 1], "embed_dims": [64, 128, 192, 256]},
 }
-COARSE_DIMS = {4: 192, 2: 256}
+OFFICIAL_EMBED_DIMS = [128, 192, 256, 512]
 
 
 def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
@@ -43,11 +46,14 @@ def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
     if variant not in VARIANTS:
         raise KeyError(f"Unknown MatchFormer variant '{variant}'; available: {', '.join(VARIANTS)}")
     spec = VARIANTS[variant]
+    dims = spec.get("embed_dims", OFFICIAL_EMBED_DIMS)
+    # the coarse level is the FPN output at 1/8: stage 2's width for stride-4 stems, stage 3's for stride 2
+    coarse_dim = dims[1] if spec["stem_stride"] == 4 else dims[2]
     return {
-        "backbone": {"stem_stride": spec["stem_stride"], "attention": spec["attention"],
+        "backbone": {"stem_stride": spec["stem_stride"], "attention": spec["attention"], "embed_dims": dims,
                      "num_heads": spec["num_heads"], "sr_ratios": spec["sr_ratios"], "tile_tokens": tile_tokens},
         "coarse": {"thr": thr, "border_rm": border_rm, "dsmax_temperature": 0.1},
-        "fine_preprocess": {"d_model_c": COARSE_DIMS[spec["stem_stride"]], "d_model_f": 128, "window_size": 5,
+        "fine_preprocess": {"d_model_c": coarse_dim, "d_model_f": dims[0], "window_size": 5,
                             "concat_coarse_feat": True},
     }
 

@@ -24,7 +24,7 @@ from ..io import atomic_write
 from ..io.pairs import parse_pairs, write_pairs
 from ..losses import correspondence, epipolar
 from ..models import get_conf
-from ..models.checkpoint import load_weights, read_checkpoint
+from ..models.checkpoint import checkpoint_payload, load_weights, read_checkpoint, write_checkpoint
 from ..models.matchformer import ARCH, MatchFormer, network_config, variant_shapes
 from ..viz import plot_curves
 from . import bootstrap, distributed
@@ -59,6 +59,7 @@ defaults = {
 
 DATASET_DEFAULTS = {
     "collection": None,  # folder with images/, sparse/, depth/, pairs files (the common layout)
+    "render": None,  # {"config": synth YAML, "overrides": {...}}: render the collection if it is missing
     "images": "images", "model": "sparse", "pairs": "pairs-train.txt",
     "supervision": "pose",  # 'pose', 'bootstrap' or 'depth'
     "bootstrap": None,  # supervision h5 (bootstrap), relative to the collection
@@ -66,7 +67,7 @@ DATASET_DEFAULTS = {
     "pose_noise_deg": 0.0,  # perturb the supervising rotation (ablation)
     "max_pairs": None,
 }
-EVAL_DEFAULTS = {"collection": None, "images": "images", "model": "sparse", "pairs": "pairs-test.txt",
+EVAL_DEFAULTS = {"collection": None, "render": None, "images": "images", "model": "sparse", "pairs": "pairs-test.txt",
                  "max_pairs": 50, "epi_threshold": 5e-4}
 
 
@@ -84,6 +85,20 @@ def load_config(config):
     if not 0 <= conf["loss"]["lambda"] <= 1:
         raise config_io.ConfigError(f"{source}: loss.lambda must lie in [0, 1].")
     return conf
+
+
+def render_missing_collections(conf):
+    """Render every synthetic collection the config names but the disk lacks (main rank only)."""
+    from ..data import synthetic
+    specs = conf["data"]["train"] + ([conf["data"]["eval"]] if conf["data"]["eval"] else [])
+    for spec in specs:
+        root = Path(spec["collection"])
+        if spec["render"] is None or (root / "sparse").exists():
+            continue
+        render = config_io.merge({"config": None, "overrides": {}}, spec["render"], "data render spec",
+                                 open_keys=("overrides",))
+        base = config_io.resolve_bases(render["config"])
+        synthetic.main(config_io.deep_update(base, render["overrides"]), root)
 
 
 def _path(collection, value):
@@ -219,17 +234,11 @@ class TrainingObjective(torch.nn.Module):
         return training_loss(self.network, batch, self.loss_conf, self.autocast)
 
 
-def _checkpoint_payload(network, variant, conf, optimizer, scheduler, step):
-    return {"format": "scenes_hloc", "format_version": 1, "arch": ARCH, "variant": variant,
-            "model": {k: v.detach().cpu() for k, v in network.state_dict().items()},
-            "config": {"matcher_conf": conf["model"]["conf"]}, "meta": {"step": step, "seed": conf["seed"]},
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "rng": torch.get_rng_state()}
-
-
-def save_training_state(path, payload):
-    with atomic_write(path) as tmp:
-        torch.save(payload, tmp)
+def _training_state(network, variant, conf, optimizer, scheduler, step):
+    state = checkpoint_payload(network, ARCH, variant, {"matcher_conf": conf["model"]["conf"]},
+                               {"step": step, "seed": conf["seed"]})
+    state.update(optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=torch.get_rng_state())
+    return state
 
 
 def evaluate_checkpoint(conf, checkpoint, step, output):
@@ -294,13 +303,18 @@ def main(config, resume=False, device=None):
     elif resume:
         logger.info("No checkpoint in %s: starting from scratch", output)
     if distributed.is_main():
+        render_missing_collections(conf)
         with atomic_write(output / "config.json") as tmp:
             tmp.write_text(json.dumps(conf, indent=1, default=str))
+    distributed.barrier()
 
     steps = conf["optim"]["steps"]
     log_path = output / "log.jsonl"
-    if distributed.is_main() and start == 0 and log_path.exists():
-        log_path.unlink()
+    if distributed.is_main() and log_path.exists():
+        # records past the resumed step belong to the lost part of the interrupted run
+        kept = [r for r in _read_log(log_path) if r["step"] <= start]
+        with atomic_write(log_path) as tmp:
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=conf["optim"]["precision"] == "bf16")
     objective = TrainingObjective(network, conf["loss"], autocast)
     if world_size > 1:
@@ -347,9 +361,8 @@ def main(config, resume=False, device=None):
             _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size)
     final = output / "model.pt"
     if distributed.is_main():
-        payload = _checkpoint_payload(network, variant, conf, optimizer, scheduler, step)
-        save_training_state(final, {k: payload[k] for k in ("format", "format_version", "arch", "variant", "model",
-                                                            "config", "meta")})
+        write_checkpoint(final, checkpoint_payload(network, ARCH, variant, {"matcher_conf": conf["model"]["conf"]},
+                                                   {"step": step, "seed": conf["seed"]}))
         plot_log(output)
         logger.info("Final weights in %s", final)
     distributed.barrier()
@@ -372,9 +385,9 @@ def _checkpoint(conf, network, variant, optimizer, scheduler, step, output, boot
     in_sync = parameters_in_sync(network, world_size)
     if not distributed.is_main():
         return
-    payload = _checkpoint_payload(network, variant, conf, optimizer, scheduler, step)
-    payload["meta"]["bootstrap_files"] = {str(k): str(v) for k, v in bootstrap_files.items()}
-    save_training_state(output / "last.pt", payload)
+    state = _training_state(network, variant, conf, optimizer, scheduler, step)
+    state["meta"]["bootstrap_files"] = {str(k): str(v) for k, v in bootstrap_files.items()}
+    write_checkpoint(output / "last.pt", state)
     record = {"kind": "checkpoint", "step": step, "ranks_in_sync": in_sync, "world_size": world_size}
     every = conf["schedule"]["eval_every"]
     with open(output / "log.jsonl", "a") as log:
