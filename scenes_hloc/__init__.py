@@ -10,3 +10,8 @@ if not logger.handlers:
     logger.addHandler(_handler)
     logger.setLevel(logging.INFO)
     logger.propagate = False
+
+from .hloc_plugin import register_if_available as _register_if_available  # noqa: E402
+from .hloc_plugin import register_with_hloc  # noqa: E402,F401
+
+_register_if_available()

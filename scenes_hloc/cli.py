@@ -34,6 +34,52 @@ def _bootstrap(args):
     print(f"Supervision written to {output}")
 
 
+def _export(args):
+    from .models.checkpoint import export_weights
+    print(f"Wrote {export_weights(args.source, args.destination, half=not args.float32)}")
+
+
+def _aachen(args):
+    from .pipelines import aachen
+    results = aachen.main(args.dataset, args.outputs, num_covis=args.num_covis, num_loc=args.num_loc, conf=args.conf,
+                          weights=args.weights, retrieval=args.retrieval, finetune_model=args.finetune,
+                          base_conf=args.base_conf, base_weights=args.base_weights, megadepth=args.megadepth,
+                          device=args.device, num_workers=args.num_workers)
+    print(f"Submission file: {results}")
+
+
+def _match(args):
+    from . import match_dense
+    features, matches = match_dense.run_from_args(args)
+    print(f"Features: {features}\nMatches: {matches}")
+
+
+def _demo(args):
+    from .pipelines import demo
+    demo.main(args.output, ablation=args.ablation, steps=args.steps)
+
+
+def _prepare_euroc(args):
+    from .data import euroc
+    output = euroc.main(args.root, args.output, args.test_sequences, args.train_sequences, args.image_size,
+                        args.overlap_range, args.pairs_per_sequence, args.candidates_per_sequence, args.frame_step,
+                        args.grid_step, args.max_gap_s, seed=args.seed)
+    print(f"Prepared EuRoC-MAV in {output}")
+
+
+def _prepare_san_francisco(args):
+    from .data import san_francisco
+    output = san_francisco.main(args.images, args.poses, args.output, args.longest_side,
+                                overlap_range=args.overlap_range, max_pairs=args.max_pairs,
+                                max_distance=args.max_distance, min_distance=args.min_distance,
+                                grid_step=args.grid_step, seed=args.seed)
+    print(f"Prepared San Francisco Landmarks in {output}")
+
+
+def _optional_int(value):
+    return None if value.lower() == "none" else int(value)
+
+
 def build_parser():
     from .models import confs
     parser = argparse.ArgumentParser(
@@ -93,6 +139,91 @@ def build_parser():
     boot.add_argument("--min-inliers", type=int, help="keep pairs with at least this many inliers (default 20)")
     boot.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     boot.set_defaults(run=_bootstrap)
+
+    from . import extract_global, match_dense
+    match = commands.add_parser(
+        "match", help="dense matching of a pairs file into hloc features.h5 / matches.h5 (hloc's match_dense)",
+        description="Dense matches quantised into hloc keypoints, exactly as hloc.match_dense does.")
+    match_dense.add_arguments(match)
+    match.set_defaults(run=_match)
+
+    aachen = commands.add_parser(
+        "aachen", help="Aachen Day-Night v1.1 localisation and submission file",
+        description="Dense-matching hloc pipeline on the documented Aachen v1.1 layout: triangulated db model, "
+                    "retrieval, localisation, results file for visuallocalization.net.")
+    aachen.add_argument("--dataset", type=Path, required=True,
+                        help="root with images_upright/, 3D-models/aachen_v_1_1/, queries/")
+    aachen.add_argument("--outputs", type=Path, required=True, help="output folder")
+    aachen.add_argument("--conf", default="scenes_aachen", choices=sorted(match_dense.confs), help="match_dense conf")
+    aachen.add_argument("--weights", type=Path, help="checkpoint of the conf's matcher")
+    aachen.add_argument("--retrieval", choices=sorted(extract_global.confs),
+                        help="global descriptor (default: netvlad if its checkpoint is cached, else gradient_gem)")
+    aachen.add_argument("--num-covis", type=int, default=20)
+    aachen.add_argument("--num-loc", type=int, default=50)
+    aachen.add_argument("--finetune", action="store_true",
+                        help="first fine-tune the base matcher with SCENES on the db images (bootstrapped F)")
+    aachen.add_argument("--base-conf", choices=sorted(confs), help="registry conf of the model to fine-tune "
+                        "(default: configs/aachen_matchformer_lite_bootstrap.yaml's)")
+    aachen.add_argument("--base-weights", type=Path, help="its checkpoint")
+    aachen.add_argument("--megadepth", type=Path, help="original-domain collection mixed into fine-tuning batches")
+    aachen.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    aachen.add_argument("--num-workers", type=int, help="data loader workers")
+    aachen.set_defaults(run=_aachen)
+
+    export = commands.add_parser(
+        "export", help="weights of a training checkpoint without optimizer state (float16), as shipped",
+        description="Strip a scenes_hloc training checkpoint (last.pt / model.pt) down to its weights.")
+    export.add_argument("source", type=Path, help="scenes_hloc checkpoint")
+    export.add_argument("destination", type=Path, help="output weights file")
+    export.add_argument("--float32", action="store_true", help="keep float32 storage (default: float16)")
+    export.set_defaults(run=_export)
+
+    demo = commands.add_parser(
+        "demo", help="SCENES end to end on synthetic domains with the shipped base model (no downloads)",
+        description="Render a new domain, evaluate SIFT and the shipped base model, fine-tune with pose "
+                    "supervision and with bootstrapping, run a same-budget source-domain control, and print "
+                    "the paper-style table; pictures and JSON go to the output folder.")
+    demo.add_argument("--output", type=Path, help="output folder (default: a fresh temporary folder)")
+    demo.add_argument("--ablation", choices=["no-argmax", "lambda0", "lambda1", "theta1"],
+                      help="also fine-tune with this loss variant and add its row")
+    demo.add_argument("--steps", type=int, help="fine-tuning steps per adapted row (default 300)")
+    demo.set_defaults(run=_demo)
+
+    from .data import euroc, san_francisco
+    prep = commands.add_parser(
+        "prepare-euroc", help="EuRoC-MAV (ASL layout) -> posed collection (undistorted 640x480, COLMAP model, pairs)",
+        description="Undistort and crop EuRoC-MAV sequences, compose body and camera poses, and select pairs "
+                    "with the paper's hemisphere pseudo-overlap.")
+    prep.add_argument("--root", type=Path, required=True, help="folder of the sequence folders (MH_01_easy, ...)")
+    prep.add_argument("--output", type=Path, required=True)
+    prep.add_argument("--test-sequences", nargs="+", default=list(euroc.TEST_SEQUENCES))
+    prep.add_argument("--train-sequences", nargs="+", help="default: every other sequence found")
+    prep.add_argument("--image-size", type=int, nargs=2, default=[640, 480], metavar=("W", "H"))
+    prep.add_argument("--overlap-range", type=float, nargs=2, default=list(euroc.OVERLAP_RANGE), metavar=("LOW", "HIGH"))
+    prep.add_argument("--pairs-per-sequence", type=_optional_int, default=euroc.PAIRS_PER_SEQUENCE)
+    prep.add_argument("--candidates-per-sequence", type=_optional_int, default=2_000_000)
+    prep.add_argument("--frame-step", type=int, default=1)
+    prep.add_argument("--grid-step", type=int, default=16)
+    prep.add_argument("--max-gap-s", type=float, default=0.05, help="drop frames in longer ground-truth gaps")
+    prep.add_argument("--seed", type=int, default=0)
+    prep.set_defaults(run=_prepare_euroc)
+
+    prep = commands.add_parser(
+        "prepare-sf", help="San Francisco Landmarks (images + GPS poses CSV) -> collection with box-heuristic pairs",
+        description="Resize San Francisco images (long side 640; padding to 640x640 happens at training) and "
+                    "select pairs with the paper's street-box heuristic on GPS poses.")
+    prep.add_argument("--images", type=Path, required=True)
+    prep.add_argument("--poses", type=Path, required=True, help="CSV with header: " + ",".join(san_francisco.COLUMNS))
+    prep.add_argument("--output", type=Path, required=True)
+    prep.add_argument("--longest-side", type=int, default=640)
+    prep.add_argument("--overlap-range", type=float, nargs=2, default=list(san_francisco.OVERLAP_RANGE),
+                      metavar=("LOW", "HIGH"))
+    prep.add_argument("--max-pairs", type=int, default=san_francisco.MAX_PAIRS)
+    prep.add_argument("--max-distance", type=float, default=50.0)
+    prep.add_argument("--min-distance", type=float, default=1.0)
+    prep.add_argument("--grid-step", type=int, default=16)
+    prep.add_argument("--seed", type=int, default=0)
+    prep.set_defaults(run=_prepare_san_francisco)
     return parser
 
 

@@ -1,0 +1,111 @@
+"""Every available matcher conf on one posed collection: the paper's table plus time per pair.
+
+    python benchmarks/bench_matchers.py --images DIR --model SPARSE --pairs PAIRS
+        [--confs sift xfeat ...] [--weights CONF=PATH ...] [--epi-threshold 5e-4] [--device cpu] [--threads N]
+
+Runs ``scenes_hloc.evaluate.main`` once per conf. By default the confs are all of
+``scenes_hloc.models.confs`` that can be built here: SIFT always, the peer baselines when the ``peers``
+extra is installed, MatchFormer/SCENES confs when their weights file exists (``--weights`` points a
+conf at one); the others are listed with the reason they were skipped. Time per pair is the median
+over the pairs of matching alone (resizing and the network; not image reading, RANSAC or metrics),
+leaving out the first pair, which warms the model up, when there are more.
+"""
+import argparse
+import statistics
+import time
+
+import torch
+
+from scenes_hloc import evaluate
+from scenes_hloc.models import confs, get_conf, load_model
+
+
+def build_error(name, weights, device):
+    """Why conf ``name`` cannot run here, or None when it can (builds it once to find out)."""
+    try:
+        load_model(get_conf(name, weights=weights)["model"], device)
+    except (ImportError, ValueError, FileNotFoundError, KeyError, RuntimeError) as error:
+        return str(error).split(". ")[0]
+    return None
+
+
+class TimedMatching:
+    """Stands in for evaluate's match_image_pair and records how long each call took."""
+
+    def __init__(self, match_image_pair, device):
+        self.match_image_pair, self.device, self.seconds = match_image_pair, torch.device(device), []
+
+    def __call__(self, *args, **kwargs):
+        start = time.perf_counter()
+        result = self.match_image_pair(*args, **kwargs)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.seconds.append(time.perf_counter() - start)
+        return result
+
+    def per_pair(self):
+        timed = self.seconds[1:] if len(self.seconds) > 1 else self.seconds
+        return statistics.median(timed)
+
+
+def run(name, args, weights):
+    timer = TimedMatching(evaluate.match_image_pair, args.device)
+    evaluate.match_image_pair = timer
+    try:
+        results = evaluate.main(args.images, args.model, args.pairs, conf=name, weights=weights,
+                                epi_threshold=args.epi_threshold, device=args.device)
+    finally:
+        evaluate.match_image_pair = timer.match_image_pair
+    return results, timer.per_pair()
+
+
+def parse_weights(items):
+    weights = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or name not in confs:
+            raise SystemExit(f"--weights takes CONF=PATH with CONF one of {', '.join(sorted(confs))}; got '{item}'")
+        weights[name] = path
+    return weights
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--images", required=True)
+    parser.add_argument("--model", required=True, help="COLMAP model with the poses")
+    parser.add_argument("--pairs", required=True)
+    parser.add_argument("--confs", nargs="+", default=None, help="default: every conf that builds here")
+    parser.add_argument("--weights", nargs="+", default=[], metavar="CONF=PATH")
+    parser.add_argument("--epi-threshold", type=float, default=5e-4, help="5e-4 indoor, 1e-4 outdoor")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    weights = parse_weights(args.weights)
+    unknown = [name for name in args.confs or [] if name not in confs]
+    if unknown:
+        raise SystemExit(f"Unknown confs {unknown}; available: {', '.join(sorted(confs))}")
+
+    rows, skipped = [], []
+    for name in args.confs or sorted(confs):
+        reason = build_error(name, weights.get(name), args.device)
+        if reason is not None:
+            skipped.append((name, reason))
+            continue
+        results, seconds = run(name, args, weights.get(name))
+        matches = statistics.mean(row["n_matches"] for row in results["pairs"])
+        rows.append(f"| {name} | {results['auc@5']:.1f} | {results['auc@10']:.1f} | {results['auc@20']:.1f} "
+                    f"| {results['precision']:.1f} | {matches:.0f} | {1000 * seconds:.0f} |")
+
+    print(f"\n{args.pairs}: {results['n_pairs'] if rows else 0} pairs, device {args.device}, "
+          f"{torch.get_num_threads()} CPU threads\n")
+    print("| matcher | AUC@5 | AUC@10 | AUC@20 | P (%) | matches | ms / pair |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    for name, reason in skipped:
+        print(f"skipped {name}: {reason}")
+
+
+if __name__ == "__main__":
+    main()
