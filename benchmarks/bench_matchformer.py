@@ -22,7 +22,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
@@ -83,16 +82,22 @@ def proc_status_kib(field):
     raise KeyError(field)
 
 
-def weights_file(variant, weights_dir, scratch):
+def rule_b_state_dict(manifest_name):
+    """Fill rule B weights of the parity tests (official key layout, with ``matcher.``)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from matchformer_fill import rule_b_state_dict as fill
+
+    return fill(manifest_name)
+
+
+def weights_file(file_name, weights_dir, scratch, rule_b_payload):
+    """(path, kind): the official file from ``weights_dir`` if there, else ``rule_b_payload()`` saved."""
     if weights_dir is not None:
-        path = Path(weights_dir) / VARIANTS[variant]["file"]
+        path = Path(weights_dir) / file_name
         if path.is_file():
             return path, "official"
-    sys.path.insert(0, str(REPO / "tests"))
-    from matchformer_fill import rule_b_state_dict
-
-    path = Path(scratch) / f"{variant}.ruleB.ckpt"
-    torch.save(rule_b_state_dict(f"matchformer_{variant}"), path)
+    path = Path(scratch) / f"{Path(file_name).stem}.ruleB.ckpt"
+    torch.save(rule_b_payload(), path)
     return path, "rule B"
 
 
@@ -131,45 +136,61 @@ def count_flops(matcher, pair):
     return counter.get_total_flops()
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def common_arguments(parser):
+    """Options shared by the matcher benchmarks."""
     parser.add_argument("--device", default=None, help="cpu / cuda (default: cuda if available)")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (CPU)")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--weights-dir", default=None, help="folder with the official .ckpt files")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--profile", action="store_true", help="print a torch.profiler table per run")
-    args = parser.parse_args(argv)
+    return parser
 
+
+def start_report(args):
+    """Device set-up and table header; returns (device, pair, matmul peaks)."""
     device = default_device(args.device)
     torch.set_num_threads(args.threads)
     pair = test_pair(device)
     peaks = {"fp32": matmul_peak(device, torch.float32), "bf16": matmul_peak(device, torch.bfloat16)}
     print(f"device {device} ({torch.get_num_threads()} threads), torch {torch.__version__}, pair {WIDTH}x{HEIGHT}; "
           f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
-    header = f"{'variant':<10} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} " \
-             f"{'GFLOP/s':>8} {'% peak':>7} {'+mem MiB':>9} {'matches':>8} {'agree':>6}"
-    print(header)
+    print(f"{'variant':<10} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} "
+          f"{'GFLOP/s':>8} {'% peak':>7} {'+mem MiB':>9} {'matches':>8} {'agree':>6}")
+    return device, pair, peaks
+
+
+def report_modes(variant, kind, build, pair, device, peaks, args):
+    """One table row per mode (exact fp32, fast bf16) of ``build(precision)`` -> matcher."""
+    outputs = {}
+    for mode in ("fp32", "bf16"):
+        matcher = build(mode).to(device)
+        params = sum(p.numel() for p in matcher.parameters())
+        flops = count_flops(matcher, pair)
+        seconds, memory, outputs[mode] = time_forward(matcher, pair, device, args.runs)
+        agree = agreement(outputs["fp32"], outputs[mode]) if mode == "bf16" else 1.0
+        rate = flops / seconds / 1e9
+        print(f"{variant:<10} {kind:<8} {'exact' if mode == 'fp32' else 'fast':<5} {params:>11,} "
+              f"{flops / 1e9:>7.1f} {seconds:>7.3f} {rate:>8.1f} {100 * rate / peaks[mode]:>6.1f}% "
+              f"{memory / 2 ** 20:>9.0f} {len(outputs[mode]['scores']):>8} {100 * agree:>5.1f}%", flush=True)
+        if args.profile:
+            with torch.profiler.profile() as profiler:
+                matcher({"image0": pair[0], "image1": pair[1]})
+            print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+
+
+def main(argv=None):
+    parser = common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    args = parser.parse_args(argv)
+    device, pair, peaks = start_report(args)
     with tempfile.TemporaryDirectory() as scratch:
         for variant in args.variants:
-            path, kind = weights_file(variant, args.weights_dir, scratch)
+            path, kind = weights_file(VARIANTS[variant]["file"], args.weights_dir, scratch,
+                                      lambda: rule_b_state_dict(f"matchformer_{variant}"))
             threshold = 0.2 if kind == "official" else 0.0
-            outputs = {}
-            for mode in ("fp32", "bf16"):
-                matcher = Matcher({"variant": variant, "weights": str(path), "precision": mode,
-                                   "match_threshold": threshold}).to(device)
-                params = sum(p.numel() for p in matcher.parameters())
-                flops = count_flops(matcher, pair)
-                seconds, memory, outputs[mode] = time_forward(matcher, pair, device, args.runs)
-                agree = agreement(outputs["fp32"], outputs[mode]) if mode == "bf16" else 1.0
-                rate = flops / seconds / 1e9
-                print(f"{variant:<10} {kind:<8} {'exact' if mode == 'fp32' else 'fast':<5} {params:>11,} "
-                      f"{flops / 1e9:>7.1f} {seconds:>7.3f} {rate:>8.1f} {100 * rate / peaks[mode]:>6.1f}% "
-                      f"{memory / 2 ** 20:>9.0f} {len(outputs[mode]['scores']):>8} {100 * agree:>5.1f}%", flush=True)
-                if args.profile:
-                    with torch.profiler.profile() as profiler:
-                        matcher({"image0": pair[0], "image1": pair[1]})
-                    print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+            report_modes(variant, kind, lambda mode: Matcher({"variant": variant, "weights": str(path), "precision": mode,
+                                                              "match_threshold": threshold}),
+                         pair, device, peaks, args)
 
 
 if __name__ == "__main__":

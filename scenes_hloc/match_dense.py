@@ -316,36 +316,24 @@ def aggregate(conf, pairs, match_path, fixed_kpts, new_images, seeds, max_kps):
     return new_kpts, pair_matches
 
 
-def _done_pairs(match_path, pairs):
-    """Pairs of ``pairs`` stored with matches0 in ``match_path`` (either orientation, new or old key)."""
+MATCH_DATASETS = ("matches0", "matching_scores0")  # a pair quantised into hloc's matches
+RAW_DATASETS = ("keypoints0", "keypoints1", "scores")  # a pair's raw dense matches
+
+
+def _stored_pairs(match_path, pairs, datasets):
+    """Pairs of ``pairs`` stored in ``match_path`` (either orientation, new or old key) with all ``datasets``."""
     if not Path(match_path).exists():
         return set()
-    done = set()
+    stored = set()
     with open_h5(match_path) as hfile:
         for name0, name1 in pairs:
             try:
                 key, _ = find_pair(hfile, name0, name1)
             except KeyError:
                 continue
-            if "matches0" in hfile[key] and "matching_scores0" in hfile[key]:
-                done.add((name0, name1))
-    return done
-
-
-def _raw_pairs(match_path, pairs):
-    """Pairs of ``pairs`` whose raw dense matches are already stored (left by an interrupted run)."""
-    if not Path(match_path).exists():
-        return set()
-    raw = set()
-    with open_h5(match_path) as hfile:
-        for name0, name1 in pairs:
-            try:
-                key, _ = find_pair(hfile, name0, name1)
-            except KeyError:
-                continue
-            if all(d in hfile[key] for d in ("keypoints0", "keypoints1", "scores")):
-                raw.add((name0, name1))
-    return raw
+            if all(d in hfile[key] for d in datasets):
+                stored.add((name0, name1))
+    return stored
 
 
 def _load_keypoints(path, names):
@@ -368,7 +356,7 @@ def match_and_assign(conf, pairs_path, image_dir, match_path, feature_path, feat
             raise FileNotFoundError(f"Reference feature file {path} does not exist.")
     pairs = unique_unordered(parse_pairs(pairs_path))
     if not overwrite:
-        done = _done_pairs(match_path, pairs)
+        done = _stored_pairs(match_path, pairs, MATCH_DATASETS)
         pairs = [p for p in pairs if p not in done]
     images = set(chain(*pairs))
 
@@ -381,7 +369,7 @@ def match_and_assign(conf, pairs_path, image_dir, match_path, feature_path, feat
         logger.info("All pairs exist. Skipping dense matching.")
         return
 
-    todo = pairs if overwrite else [p for p in pairs if p not in _raw_pairs(match_path, pairs)]
+    todo = pairs if overwrite else [p for p in pairs if p not in _stored_pairs(match_path, pairs, RAW_DATASETS)]
     if len(todo) < len(pairs):
         logger.info("Re-using the raw matches of %d pairs from an interrupted run.", len(pairs) - len(todo))
     if todo:

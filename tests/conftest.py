@@ -1,5 +1,6 @@
 """Collections rendered once per test session and shared by the tests that only read them."""
 import pytest
+import torch
 
 from scenes import small_config
 from scenes_hloc.data import synthetic
@@ -9,3 +10,12 @@ from scenes_hloc.data import synthetic
 def indoor_320(tmp_path_factory):
     """synth_indoor at 320x240, 24 images (12 train, 12 test)."""
     return synthetic.main(small_config("synth_indoor", scale=2, num_images=24), tmp_path_factory.mktemp("indoor_320"))
+
+
+@pytest.fixture(autouse=True, scope="session")
+def single_thread():
+    """One intra-op thread: on shared CI cores, OpenMP barriers of 2+ threads can cost 10x."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

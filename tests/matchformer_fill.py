@@ -1,4 +1,5 @@
-"""Deterministic weights for parity tests: fill rule B of shared/reference/matchers.md (splitmix64)."""
+"""Deterministic weights for the parity tests (MatchFormer, ASpanFormer): fill rule B of
+shared/reference/matchers.md (splitmix64)."""
 import json
 from pathlib import Path
 
@@ -50,14 +51,40 @@ def rule_b_state_dict(name):
             values = 1.0 + 0.1 * base
         elif fill_class == "running_var":
             values = 1.0 + np.abs(base)
+        elif fill_class == "keep_init":
+            values = np.float64(initial_value(key))
+        elif fill_class == "keep_constant":
+            values = constant_value(key)
         else:
-            raise ValueError(f"fill class {fill_class} of {key} is not used by MatchFormer")
-        state[key] = torch.from_numpy(values.astype(np.float32).reshape(shape))
+            raise ValueError(f"unknown fill class {fill_class} of {key}")
+        state[key] = torch.from_numpy(np.asarray(values, dtype=np.float32).reshape(shape))
     return state
 
 
-def checksum(state):
-    return float(sum(v.double().sum() for v in state.values()))
+INITIAL_VALUES = {"coarse_matching.temperature": 10.0, "attention.temp": 1.0}
+
+
+def initial_value(key):
+    """ASpanFormer's learnable scalars keep their initial values."""
+    for suffix, value in INITIAL_VALUES.items():
+        if key.endswith(suffix):
+            return value
+    raise ValueError(f"no initial value known for {key}")
+
+
+def constant_value(key):
+    """ASpanFormer's ``sample_offset``: the 8 x 8 grid (a - 3.5, b - 3.5) for row n = 8a + b."""
+    if not key.endswith("sample_offset"):
+        raise ValueError(f"no constant known for {key}")
+    steps = np.arange(8) - 3.5
+    return np.stack(np.meshgrid(steps, steps, indexing="ij"), -1).reshape(64, 2)
+
+
+def checksum(state, name=None):
+    """float64 sum of ``state``; with a manifest ``name``, only of the rule-derived tensors (as stored in
+    fill_checksums.json: initial values and constants are left out)."""
+    derived = {entry[0] for entry in manifest(name) if not entry[3].startswith("keep_")} if name else state
+    return float(sum(v.double().sum() for k, v in state.items() if k in derived))
 
 
 def expected_checksum(name):

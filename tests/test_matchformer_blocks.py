@@ -6,15 +6,6 @@ from scenes_hloc.models import linear_attention as la
 from scenes_hloc.models.matchformer import MatchFormer, network_config
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: on shared CI cores, OpenMP barriers of 2+ threads can cost 10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def reference_linear_attention(q, k, v, heads, eps=1e-6):
     """The fact sheet's formula, literally (with the 1/n_v and *n_v guard)."""
     B, L, C = q.shape

@@ -3,22 +3,13 @@ import numpy as np
 import pytest
 import torch
 
-from matchformer_fill import PARITY, SHARED, checksum, expected_checksum, rule_b_base, rule_b_state_dict
+from matchformer_fill import PARITY, checksum, expected_checksum, rule_b_base, rule_b_state_dict
 from scenes_hloc.models.checkpoint import load_weights
 from scenes_hloc.models.matchformer import MatchFormer, network_config
 
 pytestmark = pytest.mark.skipif(not PARITY.is_dir(), reason=f"parity data folder {PARITY} not found (needs shared/ beside the repo)")
 
 VARIANTS = ["lite_la", "large_la", "lite_sea", "large_sea"]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: on shared CI cores, OpenMP barriers of 2+ threads can cost 10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def assert_close(actual, reference, atol, what):

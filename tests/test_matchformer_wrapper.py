@@ -11,15 +11,6 @@ from scenes_hloc.models.matchformer import Matcher, MatchFormer, network_config
 pytestmark = pytest.mark.skipif(not PARITY.is_dir(), reason=f"parity data folder {PARITY} not found (needs shared/ beside the repo)")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """One intra-op thread: on shared CI cores, OpenMP barriers of 2+ threads can cost 10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def lite_la_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("weights") / "indoor-lite-LA.ckpt"

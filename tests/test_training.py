@@ -10,7 +10,7 @@ import torch
 from scenes_hloc.config import ConfigError
 from scenes_hloc.data.pairs_dataset import PairDataset
 from scenes_hloc.io.pairs import parse_pairs
-from scenes_hloc.models import get_conf, load_model
+from scenes_hloc.models import PACKAGED_WEIGHTS, get_conf, load_model
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.training import trainer
 
@@ -119,3 +119,23 @@ def test_shipped_training_configs_load():
         assert conf["optim"]["lr"] == 1e-4 and conf["optim"]["weight_decay"] == 0.01, path
     ablation = trainer.load_config(configs / "ablations" / "euroc_theta1.yaml")
     assert ablation["loss"]["theta"] == 1.0 and ablation["data"]["train"][0]["supervision"] == "pose"
+
+
+@pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base model")
+def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_model(indoor_320, tmp_path):
+    from scenes_hloc.training import bootstrap
+    base = str(PACKAGED_WEIGHTS / "scenes_base.pt")
+    rules = {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}
+    first = bootstrap.main(rules, get_conf("scenes_base", weights=base), indoor_320 / "images",
+                           indoor_320 / "pairs-train.txt", tmp_path / "first.h5")
+    output = tmp_path / "iterative"
+    conf = _config(indoor_320, output, steps=4, model={"conf": "scenes_base", "weights": base},
+                   schedule={"bootstrap_every": 2}, data={"train": [
+                       {"collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(first)}]})
+    conf["bootstrap"] = rules
+    trainer.main(conf)
+    refreshed = output / "bootstrap-0-step000002.h5"
+    assert refreshed.exists()
+    _, header = read_checkpoint(output / "last.pt")
+    assert header["meta"]["bootstrap_files"] == {"0": str(refreshed)}
+    assert len(bootstrap.read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(indoor_320 / "pairs-train.txt"))

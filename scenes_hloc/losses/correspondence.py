@@ -84,7 +84,7 @@ def coarse_loss(data, conf=None):
 
 def fine_ground_truth(data):
     """expec_f_gt [M, 2]: the warped image0 grid point relative to each image1 window, in window units."""
-    (h1c, w1c), (h1f, w1f) = data["hw1_c"], data["hw1_f"]
+    (h1c, w1c), h1f = data["hw1_c"], data["hw1_f"][0]
     h1, w1 = data["image1"].shape[2:]
     cell = torch.tensor([w1 / w1c, h1 / h1c], device=data["j_ids"].device)
     fine_scale = h1 / h1f

@@ -1,0 +1,75 @@
+"""LoFTR's fine-level transformer (``loftr_fine``): linear-attention self and cross layers on the W x W
+windows of every coarse match, each window its own short sequence."""
+import torch
+import torch.nn as nn
+
+from ..config import merge
+from .linear_attention import elu_feature_map
+
+default_config = {
+    "d_model": 128,
+    "nhead": 8,
+    "layer_names": ["self", "cross"],
+}
+
+
+def windowed_linear_attention(q, k, v, num_heads, eps=1e-6):
+    """Per-head linear attention (elu+1 feature map) for many short sequences.
+
+    q: [M, L, C], k, v: [M, S, C] -> [M, L, C]. With sequences this short, per-head [D, D] summaries are
+    far smaller than the block-diagonal [C, C] form of ``linear_attention``.
+    """
+    m, length, channels = q.shape
+    head_dim = channels // num_heads
+    phi_q = elu_feature_map(q).reshape(m, length, num_heads, head_dim)
+    phi_k = elu_feature_map(k).reshape(m, -1, num_heads, head_dim)
+    v = v.reshape(m, -1, num_heads, head_dim)
+    kv = torch.einsum("mshd,mshe->mhde", phi_k, v)
+    normaliser = torch.einsum("mlhd,mhd->mlh", phi_q, phi_k.sum(1)) + eps
+    out = torch.einsum("mlhd,mhde->mlhe", phi_q, kv) / normaliser[..., None]
+    return out.reshape(m, length, channels)
+
+
+class EncoderLayer(nn.Module):
+    """x <- x + norm2(mlp([x, norm1(merge(attention(x, source)))]))."""
+
+    def __init__(self, d_model, num_heads):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q_proj = nn.Linear(d_model, d_model, bias=False)
+        self.k_proj = nn.Linear(d_model, d_model, bias=False)
+        self.v_proj = nn.Linear(d_model, d_model, bias=False)
+        self.merge = nn.Linear(d_model, d_model, bias=False)
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * d_model, 2 * d_model, bias=False), nn.ReLU(inplace=True),
+            nn.Linear(2 * d_model, d_model, bias=False))
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+
+    def forward(self, x, source):
+        """x: [M, L, C], source: [M, S, C] -> [M, L, C]."""
+        message = windowed_linear_attention(self.q_proj(x), self.k_proj(source), self.v_proj(source), self.num_heads)
+        message = self.norm1(self.merge(message))
+        return x + self.norm2(self.mlp(torch.cat([x, message], -1)))
+
+
+class FineTransformer(nn.Module):
+    def __init__(self, config=None):
+        super().__init__()
+        self.config = conf = merge(default_config, config, source="aspanformer fine transformer config")
+        if any(name not in ("self", "cross") for name in conf["layer_names"]):
+            raise ValueError(f"fine transformer layer names must be 'self' or 'cross', got {conf['layer_names']}")
+        self.layers = nn.ModuleList([EncoderLayer(conf["d_model"], conf["nhead"]) for _ in conf["layer_names"]])
+
+    def forward(self, feat0, feat1):
+        """feat0, feat1: [M, W*W, C] windows -> same shapes.
+
+        Cross layers update image0 from image1, then image1 from the *updated* image0.
+        """
+        for layer, name in zip(self.layers, self.config["layer_names"]):
+            if name == "self":
+                feat0, feat1 = layer(feat0, feat0), layer(feat1, feat1)
+            else:
+                feat0 = layer(feat0, feat1)
+                feat1 = layer(feat1, feat0)
+        return feat0, feat1
