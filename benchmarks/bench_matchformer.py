@@ -10,7 +10,8 @@ the allocator already holds is not counted), and how many exact-mode matches the
 reproduces within 1 px. torch's flop counter does not count the CPU flash-attention kernel, so SEA
 FLOPs (and GFLOP/s) are underestimates.
 
-Weights: the official files from ``--weights-dir`` when present, else fill rule B of the parity tests
+Weights: the official files from ``--weights-dir`` when present, else fill rule B of the parity tests;
+``mini_la`` (the package's own variant) uses the shipped, trained ``scenes_base`` weights
 (tests/matchformer_fill.py; needs shared/parity beside the repo). Under rule B almost no match passes
 the 0.2 threshold at this size, so agreement is measured on all mutual nearest neighbours (threshold 0)
 unless official weights are used.
@@ -26,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from scenes_hloc.models import default_device
+from scenes_hloc.models import PACKAGED_WEIGHTS, default_device
 from scenes_hloc.models.matchformer import VARIANTS, Matcher
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,9 +186,12 @@ def main(argv=None):
     device, pair, peaks = start_report(args)
     with tempfile.TemporaryDirectory() as scratch:
         for variant in args.variants:
-            path, kind = weights_file(VARIANTS[variant]["file"], args.weights_dir, scratch,
-                                      lambda: rule_b_state_dict(f"matchformer_{variant}"))
-            threshold = 0.2 if kind == "official" else 0.0
+            if VARIANTS[variant]["file"] is None:
+                path, kind = PACKAGED_WEIGHTS / "scenes_base.pt", "trained here"
+            else:
+                path, kind = weights_file(VARIANTS[variant]["file"], args.weights_dir, scratch,
+                                          lambda: rule_b_state_dict(f"matchformer_{variant}"))
+            threshold = 0.0 if kind == "rule B" else 0.2
             report_modes(variant, kind, lambda mode: Matcher({"variant": variant, "weights": str(path), "precision": mode,
                                                               "match_threshold": threshold}),
                          pair, device, peaks, args)

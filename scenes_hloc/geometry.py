@@ -103,7 +103,8 @@ def estimate_relative_pose(kpts0, kpts1, K0, K1, threshold=0.5, confidence=0.999
     kpts0, kpts1: [N, 2] undistorted pixel coordinates; K0, K1: [3, 3]. The pixel ``threshold``
     is divided by the mean focal length of both cameras, as RANSAC runs on normalised coordinates.
     Among the candidate essential matrices, the decomposition with most cheirality inliers wins.
-    Returns (R [3, 3], t [3] unit norm, inlier mask [N]) or None with fewer than 5 matches or on failure.
+    Returns (R [3, 3], t [3] unit norm, inlier mask [N]) or None with fewer than 5 matches or on failure
+    (including OpenCV errors on degenerate input).
     """
     kpts0, kpts1 = np.asarray(kpts0, np.float64).reshape(-1, 2), np.asarray(kpts1, np.float64).reshape(-1, 2)
     if len(kpts0) < 5:
@@ -112,8 +113,11 @@ def estimate_relative_pose(kpts0, kpts1, K0, K1, threshold=0.5, confidence=0.999
     norm0 = (kpts0 - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]]
     norm1 = (kpts1 - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]]
     mean_focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(norm0, norm1, np.eye(3), threshold=threshold / mean_focal,
-                                   prob=confidence, method=cv2.RANSAC)
+    try:
+        E, mask = cv2.findEssentialMat(norm0, norm1, np.eye(3), threshold=threshold / mean_focal,
+                                       prob=confidence, method=cv2.RANSAC)
+    except cv2.error:  # degenerate samples (e.g. repeated points) trip OpenCV's polynomial solver
+        return None
     if E is None or E.size == 0:
         return None
     best = None

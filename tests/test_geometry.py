@@ -111,3 +111,14 @@ def test_warp_points_with_depth_of_a_plane():
     assert not valid_occluded[kpts1[:, 0] > 80.5].any()
     _, valid_no_depth = warp_points_with_depth(kpts0, torch.zeros_like(depth0), K, K, T)
     assert not valid_no_depth.any()
+
+
+def test_ransac_on_degenerate_matches_is_a_counted_failure_not_a_crash(monkeypatch):
+    import cv2
+
+    def degenerate(*args, **kwargs):  # what OpenCV's polynomial solver raises on some degenerate samples
+        raise cv2.error("(-215:Assertion failed) std::abs(coeffs[n].re) + std::abs(coeffs[n].im) > DBL_EPSILON")
+
+    monkeypatch.setattr(cv2, "findEssentialMat", degenerate)
+    _, (K0, R0, t0, K1, R1, t1, kpts0, kpts1) = _scene_tensors(5)
+    assert estimate_relative_pose(kpts0.numpy(), kpts1.numpy(), K0.numpy(), K1.numpy()) is None

@@ -32,8 +32,11 @@ def estimate_fundamental(kpts0, kpts1, threshold=0.5, confidence=0.99999):
     """(F [3, 3] or None, inlier count) from matches [M, 2] with OpenCV's RANSAC."""
     if len(kpts0) < 8:
         return None, 0
-    F, mask = cv2.findFundamentalMat(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64),
-                                     cv2.FM_RANSAC, threshold, confidence)
+    try:
+        F, mask = cv2.findFundamentalMat(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64),
+                                         cv2.FM_RANSAC, threshold, confidence)
+    except cv2.error:  # degenerate matches: no estimate, the pair is rejected
+        return None, 0
     if F is None or F.shape != (3, 3):
         return None, 0
     return F, int(mask.sum())
