@@ -114,3 +114,18 @@ def test_combination_honours_the_ablation_extremes():
     coarse, fine = torch.tensor(2.0), torch.tensor(4.0)
     assert combine(coarse, fine, 0.0) is coarse and combine(coarse, fine, 1.0) is fine
     assert combine(coarse, fine, 0.25).item() == pytest.approx(2.5)
+
+
+def test_fine_loss_within_reach_ignores_matches_refinement_cannot_fix():
+    F = _fundamental(4)[None]
+    points0 = torch.tensor([[10.0, 12.0], [30.0, 20.0]], dtype=torch.float64)
+    lines = torch.cat([points0, torch.ones(2, 1, dtype=torch.float64)], 1) @ F[0].T
+    normals = lines[:, :2] / lines[:, :2].norm(dim=1, keepdim=True)
+    foot = -lines[:, 2:] * lines[:, :2] / lines[:, :2].norm(dim=1, keepdim=True) ** 2
+    coarse = foot + normals * torch.tensor([[3.0], [40.0]], dtype=torch.float64)  # near / far from the line
+    refined = foot + normals * torch.tensor([[1.0], [36.0]], dtype=torch.float64)
+    batch = torch.zeros(2, dtype=torch.long)
+    within = fine_epipolar_loss(points0, refined, F, batch, None, coarse, reach=8.0)
+    everything = fine_epipolar_loss(points0, refined, F, batch, {"fine_within_reach": False}, coarse, reach=8.0)
+    assert within.item() == pytest.approx(1.0, abs=1e-6)
+    assert everything.item() == pytest.approx(18.5, abs=1e-6)

@@ -113,8 +113,9 @@ def test_shipped_training_configs_load():
     from pathlib import Path
     configs = Path(__file__).resolve().parents[1] / "configs"
     training = [p for p in configs.rglob("*.yaml") if not p.name.startswith("synth")]
-    assert len(training) >= 11
-    for path in training:
+    assert len(training) >= 12
+    assert trainer.load_config(configs / "pretrain_scenes_base.yaml")["data"]["train"][0]["supervision"] == "depth"
+    for path in (p for p in training if not p.name.startswith("pretrain")):  # the paper's fine-tuning settings
         conf = trainer.load_config(path)
         assert conf["optim"]["lr"] == 1e-4 and conf["optim"]["weight_decay"] == 0.01, path
     ablation = trainer.load_config(configs / "ablations" / "euroc_theta1.yaml")

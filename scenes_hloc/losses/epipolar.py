@@ -19,6 +19,7 @@ defaults = {
     "focal_gamma": 2.0,
     "fine_loss": "linear",  # 'linear' (paper), 'huber' or 'cauchy'
     "fine_scale": 1.0,  # pixels: the transition of the robust fine losses
+    "fine_within_reach": True,  # fine loss only on matches refinement can bring onto their line (False: paper)
     "lambda": 0.5,  # total = (1 - lambda) * coarse + lambda * fine
 }
 
@@ -69,7 +70,8 @@ def epipolar_pseudo_ground_truth(conf_matrix, on_line, argmax=True):
 def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
     """Classification loss of the coarse confidences against the pseudo ground truth.
 
-    'bce': binary cross-entropy over every entry of the valid rows (mean);
+    'bce': binary cross-entropy of each valid row (one classification of an image0 cell over all image1
+    cells: summed over the row), averaged over the rows;
     'focal': LoFTR's sparse focal loss on the positive entries only (mean).
     Returns a scalar (0 when no row is valid, keeping the graph).
     """
@@ -79,20 +81,28 @@ def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
         return conf_matrix.sum() * 0
     if conf["coarse_loss"] == "bce":
         entry = -(target * p.log() + (~target) * (1 - p).log())
-        return entry[rows].mean()
+        return entry[rows].sum(-1).mean()
     if conf["coarse_loss"] == "focal":
         positives = p[target]
         return (-conf["focal_alpha"] * (1 - positives) ** conf["focal_gamma"] * positives.log()).mean()
     raise ValueError(f"Unknown coarse_loss '{conf['coarse_loss']}'; expected 'bce' or 'focal'.")
 
 
-def fine_epipolar_loss(mkpts0_f, mkpts1_f, F, batch_ids, conf=None):
+def fine_epipolar_loss(mkpts0_f, mkpts1_f, F, batch_ids, conf=None, mkpts1_c=None, reach=None):
     """Mean robustified pixel distance of refined matches to their epipolar lines.
 
     mkpts0_f, mkpts1_f: [M, 2] in input pixels; F: [N, 3, 3]; batch_ids: [M] pair of each match.
     g is linear in the paper; 'huber' / 'cauchy' use ``fine_scale`` pixels as the transition.
+    With ``fine_within_reach``, the coarse points mkpts1_c [M, 2] and ``reach`` (the fine window's
+    radius in pixels), only matches whose coarse point lies within reach of its line count: refinement
+    cannot move the others onto the line, and pulling their heatmaps to the window's edge only
+    distorts the features (a departure from the paper, which averages over all matches).
     """
     conf = {**defaults, **(conf or {})}
+    if conf["fine_within_reach"] and mkpts1_c is not None and len(mkpts0_f):
+        coarse_distance = left_to_right_epipolar_distance(mkpts0_f[:, None], mkpts1_c[:, None], F[batch_ids])[:, 0]
+        keep = coarse_distance <= reach
+        mkpts0_f, mkpts1_f, batch_ids = mkpts0_f[keep], mkpts1_f[keep], batch_ids[keep]
     if len(mkpts0_f) == 0:
         return mkpts1_f.sum() * 0
     distance = left_to_right_epipolar_distance(mkpts0_f[:, None], mkpts1_f[:, None], F[batch_ids])[:, 0]

@@ -37,7 +37,7 @@ from ..viz import plot_matches
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 ROWS = ("sift", "base", "source_control", "scenes_pose", "scenes_bootstrap")
-PEERS = ("aliked+lightglue", "disk+lightglue", "xfeat", "xfeat+lighterglue")
+PEERS = ("aliked+lightglue", "xfeat+lighterglue")  # the faster peers: the demo's budget is 15 minutes
 EPI_THRESHOLD = 5e-4
 
 conf = {
@@ -45,8 +45,9 @@ conf = {
     "focal": 250.0,
     "num_images": 200,  # new domain: 150 train + 50 test images
     "seed": 11,
-    "test_pairs": 150,
-    "steps": 300,  # fine-tuning steps of every adapted row (and of the control)
+    "test_pairs": 80,
+    "bootstrap_pairs": 400,  # train pairs whose F the base model estimates
+    "steps": 250,  # fine-tuning steps of every adapted row (and of the control)
     "batch_size": 2,
     "lr": 1.0e-4,
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
@@ -146,6 +147,8 @@ def main(output=None, ablation=None, steps=None):
     indoor = render("synth_indoor", output / "data" / "indoor", conf["seed"], conf["num_images"])
     test_pairs = output / "pairs-test.txt"
     write_pairs(test_pairs, parse_pairs(drone / "pairs-test.txt")[:conf["test_pairs"]])
+    bootstrap_pairs = output / "pairs-bootstrap.txt"
+    write_pairs(bootstrap_pairs, parse_pairs(drone / "pairs-train.txt")[:conf["bootstrap_pairs"]])
 
     def run_eval(name, conf_name, weights=None):
         results = evaluate(drone / "images", drone / "sparse", test_pairs, conf=conf_name, weights=weights,
@@ -168,9 +171,10 @@ def main(output=None, ablation=None, steps=None):
 
     # 4. bootstrapped SCENES: F from the base model's matches on the train pairs
     supervision = bootstrap.main(conf["bootstrap"], get_conf("scenes_base", weights=str(base_weights)),
-                                 drone / "images", drone / "pairs-train.txt", output / "bootstrap.h5")
+                                 drone / "images", bootstrap_pairs, output / "bootstrap.h5")
     boot_run = output / "runs" / "scenes_bootstrap"
     boot_weights = trainer.main(finetune_config(boot_run, [{"collection": str(drone), "supervision": "bootstrap",
+                                                            "pairs": str(bootstrap_pairs.resolve()),
                                                             "bootstrap": str(supervision.resolve())}], steps=steps),
                                 resume=True)
     results["scenes_bootstrap"] = run_eval("scenes_bootstrap", "scenes_base", boot_weights)

@@ -210,8 +210,9 @@ def training_loss(network, batch, loss_conf, autocast):
         rows &= epipolar_rows[:, None]
         coarse = epipolar.coarse_epipolar_loss(data["conf_matrix"], target, rows, loss_conf)
         predicted = epipolar_rows[data["m_bids"]]
+        reach = (data["W"] // 2) * batch["image1"].shape[2] / data["hw1_f"][0]  # fine window radius (px)
         fine = epipolar.fine_epipolar_loss(data["mkpts0_f"][predicted], data["mkpts1_f"][predicted], Fm,
-                                           data["m_bids"][predicted], loss_conf)
+                                           data["m_bids"][predicted], loss_conf, data["mkpts1_c"][predicted], reach)
         total = total + epipolar.combine(coarse, fine, loss_conf["lambda"])
         terms.update(coarse_epipolar=coarse.detach(), fine_epipolar=fine.detach())
     if has_depth.any():
