@@ -12,7 +12,6 @@ Size rules of the network: H and W multiples of 32; per image the coarsest-level
 ``ds = floor(coarse grid / coarsest level)`` must be >= 1 and divide the coarse grid. The Matcher wrapper
 resizes and pads any image to such a size.
 """
-import contextlib
 
 import torch
 import torch.nn as nn
@@ -26,6 +25,7 @@ from .coarse_matching import CoarseMatching
 from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .matchformer import inside, to_grayscale, to_original
+from .wrapper import check_conf, precision_context
 
 ARCH = "aspanformer"
 DRIVE_HINT = "weights_aspanformer.tar (Google-Drive link in the ml-aspanformer README, github.com/apple/ml-aspanformer)"
@@ -197,23 +197,13 @@ class Matcher(nn.Module):
     def __init__(self, conf):
         super().__init__()
         self.conf = conf = merge(self.default_conf, conf, source="aspanformer model conf")
-        if conf["precision"] not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got '{conf['precision']}'")
+        check_conf(conf, "ASpanFormer", VARIANTS, missing_weights_message)
         variant = conf["variant"]
-        if variant not in VARIANTS:
-            raise KeyError(f"Unknown ASpanFormer variant '{variant}'; available: {', '.join(VARIANTS)}")
-        if not conf["weights"]:
-            raise ValueError(missing_weights_message(variant))
         self.net = ASpanFormer(network_config(variant, conf["match_threshold"], conf["border_rm"]))
         self.checkpoint_header = load_weights(self.net, conf["weights"], ARCH, variant,
                                               ignore=CONSTANT_KEYS, optional=OPTIONAL_KEYS)
         # oneDNN convolutions are fastest on channels-last tensors (same math, other memory order)
         self.net.eval().to(memory_format=torch.channels_last)
-
-    def precision_context(self, device):
-        if self.conf["precision"] == "bf16":
-            return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
 
     @torch.inference_mode()
     def forward(self, data):
@@ -232,7 +222,7 @@ class Matcher(nn.Module):
         if mask0 is not None or mask1 is not None:
             net_input["mask0"] = mask0 if mask0 is not None else full_mask(image0)
             net_input["mask1"] = mask1 if mask1 is not None else full_mask(image1)
-        with self.precision_context(image0.device):
+        with precision_context(self.conf["precision"], image0.device):
             out = self.net(net_input)
         refined = to_original(out["mkpts1_f"].float(), scale1)
         other = to_original(out["mkpts0_f"].float(), scale0)

@@ -9,7 +9,6 @@ Variants (official checkpoints, from the Google-Drive folder linked in the Match
 | lite_sea  | outdoor-lite-SEA.ckpt   | 4    | SEA       | 192 ch @1/8, 128 @1/4 |
 | large_sea | indoor-large-SEA.ckpt   | 2    | SEA       | 256 ch @1/8, 128 @1/2 |
 """
-import contextlib
 
 import torch
 import torch.nn as nn
@@ -21,6 +20,7 @@ from ..config import merge
 from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .matchformer_backbone import MatchFormerBackbone
+from .wrapper import check_conf, precision_context
 
 ARCH = "matchformer"
 DRIVE_HINT = "the Google-Drive folder linked in the MatchFormer README (github.com/jamycheung/MatchFormer)"
@@ -171,21 +171,11 @@ class Matcher(nn.Module):
     def __init__(self, conf):
         super().__init__()
         self.conf = conf = merge(self.default_conf, conf, source="matchformer model conf")
-        if conf["precision"] not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got '{conf['precision']}'")
+        check_conf(conf, "MatchFormer", VARIANTS, missing_weights_message)
         variant = conf["variant"]
-        if variant not in VARIANTS:
-            raise KeyError(f"Unknown MatchFormer variant '{variant}'; available: {', '.join(VARIANTS)}")
-        if not conf["weights"]:
-            raise ValueError(missing_weights_message(variant))
         self.net = MatchFormer(network_config(variant, conf["match_threshold"], conf["border_rm"], conf["tile_tokens"]))
         self.checkpoint_header = load_weights(self.net, conf["weights"], ARCH, variant, candidates=variant_shapes())
         self.net.eval()
-
-    def precision_context(self, device):
-        if self.conf["precision"] == "bf16":
-            return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
 
     @torch.inference_mode()
     def forward(self, data):
@@ -206,7 +196,7 @@ class Matcher(nn.Module):
         net_input["image0"], net_input["image1"] = padded[0][0], padded[1][0]
         if any(image.shape[2:] != (height, width) for image, _ in fitted):
             net_input["mask0"], net_input["mask1"] = padded[0][1], padded[1][1]
-        with self.precision_context(net_input["image0"].device):
+        with precision_context(self.conf["precision"], net_input["image0"].device):
             out = self.net(net_input)
         refined = to_original(out["mkpts1_f"].float(), fitted[1][1])
         other = to_original(out["mkpts0_f"].float(), fitted[0][1])
