@@ -5,7 +5,9 @@ import numpy as np
 import pycolmap
 import pytest
 
+from scenes_hloc import extract_global
 from scenes_hloc.io.colmap import posed_images, read_model, write_posed_model
+from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.localize_sfm import read_results
 from scenes_hloc.pipelines import aachen
 
@@ -69,3 +71,19 @@ def test_finetune_config_points_at_the_dataset(tmp_path, megadepth):
     assert len(train) == (1 if megadepth is None else 2)
     assert conf["optim"]["lr"] == 1e-4 and conf["optim"]["weight_decay"] == 0.01
     assert conf["output"] == str(tmp_path / "out" / "finetune")
+
+
+@pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base model")
+def test_bootstrap_finetuning_on_the_db_images_runs_end_to_end(tmp_path, indoor_320):
+    make_aachen_layout(indoor_320, tmp_path / "aachen")
+    images = tmp_path / "aachen" / "images_upright"
+    descriptors = extract_global.main(extract_global.confs["gradient_gem"], images, tmp_path / "outputs", num_workers=0)
+    overrides = {"optim": {"steps": 2, "batch_size": 1, "warmup_steps": 0}, "data": {"resize_max": 320, "num_workers": 0},
+                 "schedule": {"checkpoint_every": 2, "log_every": 1, "eval_every": 0},
+                 "bootstrap": {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}}
+    conf, weights = aachen.finetune(tmp_path / "aachen", images, tmp_path / "outputs", descriptors,
+                                    base_conf="scenes_base", base_weights=PACKAGED_WEIGHTS / "scenes_base.pt",
+                                    overrides=overrides)
+    pairs = (tmp_path / "outputs" / "pairs-db-finetune.txt").read_text().split("\n")
+    assert pairs and all(line.startswith("db/") for line in pairs if line)
+    assert weights.exists() and conf == "scenes_base"
