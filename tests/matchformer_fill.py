@@ -89,3 +89,17 @@ def checksum(state, name=None):
 
 def expected_checksum(name):
     return json.loads((PARITY / "fill_checksums.json").read_text())[name]["B"]
+
+
+def forced_pairs(ref, data):
+    """The data dict of the stored forced coarse pairs (image0 cell i_ids <-> image1 cell j_ids) for the fine stage."""
+    i_ids, j_ids = torch.from_numpy(ref["forced_i_ids"]), torch.from_numpy(ref["forced_j_ids"])
+    width = int(ref["hw0_c"][1])
+    scale = data["hw0_i"][0] / data["hw0_c"][0]
+    forced = {key: data[key] for key in ("hw0_i", "hw1_i", "hw0_c", "hw1_c", "hw0_f", "hw1_f")}
+    forced.update(
+        b_ids=torch.zeros_like(i_ids), i_ids=i_ids, j_ids=j_ids,
+        mkpts0_c=torch.stack([i_ids % width, i_ids // width], 1) * scale,
+        mkpts1_c=torch.stack([j_ids % width, j_ids // width], 1) * scale,
+        mconf=data["conf_matrix"][0, i_ids, j_ids])
+    return forced

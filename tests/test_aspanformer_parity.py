@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from matchformer_fill import PARITY, checksum, expected_checksum, rule_b_base, rule_b_state_dict
+from matchformer_fill import PARITY, checksum, expected_checksum, forced_pairs, rule_b_base, rule_b_state_dict
 from scenes_hloc.models.aspanformer import ASpanFormer, CONSTANT_KEYS, OPTIONAL_KEYS, network_config
 from scenes_hloc.models.checkpoint import load_weights
 
@@ -118,15 +118,7 @@ def test_fine_stage_of_matches(run):
 def test_forced_pairs_fine_stage(run):
     """Fine preprocessing, transformer and matching on the 24 stored forced coarse pairs."""
     ref, net, data, _ = run
-    i_ids, j_ids = torch.from_numpy(ref["forced_i_ids"]), torch.from_numpy(ref["forced_j_ids"])
-    width = int(ref["hw0_c"][1])
-    scale = data["hw0_i"][0] / data["hw0_c"][0]
-    forced = {key: data[key] for key in ("hw0_i", "hw1_i", "hw0_c", "hw1_c", "hw0_f", "hw1_f")}
-    forced.update(
-        b_ids=torch.zeros_like(i_ids), i_ids=i_ids, j_ids=j_ids,
-        mkpts0_c=torch.stack([i_ids % width, i_ids // width], 1) * scale,
-        mkpts1_c=torch.stack([j_ids % width, j_ids // width], 1) * scale,
-        mconf=data["conf_matrix"][0, i_ids, j_ids])
+    forced = forced_pairs(ref, data)
     with torch.inference_mode():
         pre0, pre1 = net.fine_preprocess(data["feat_f0"], data["feat_f1"], data["feat_c0"], data["feat_c1"], forced)
         tr0, tr1 = net.loftr_fine(pre0, pre1)

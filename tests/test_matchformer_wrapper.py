@@ -93,3 +93,8 @@ def test_network_rejects_unequal_sizes():
         net = MatchFormer(network_config("lite_la"))
     with pytest.raises(ValueError, match="equal image sizes"):
         net({"image0": torch.zeros(1, 1, 64, 64), "image1": torch.zeros(1, 1, 64, 72)})
+
+
+def test_missing_weights_of_the_package_variant_points_at_its_checkpoints():
+    with pytest.raises(ValueError, match="mini_la has no official checkpoint.*'scenes_base'"):
+        Matcher({"variant": "mini_la"})

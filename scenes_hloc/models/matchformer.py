@@ -109,6 +109,9 @@ def variant_shapes():
 
 def missing_weights_message(variant):
     file = VARIANTS[variant]["file"] if variant in VARIANTS else "<variant>.ckpt"
+    if file is None:  # the package's own variant: no official release exists
+        return (f"MatchFormer {variant} has no official checkpoint; pass a scenes_hloc checkpoint of it as conf "
+                f"model.weights or with the CLI's --weights flag (conf 'scenes_base' names the shipped one).")
     return (f"MatchFormer {variant} needs its official checkpoint '{file}' (from {DRIVE_HINT}) or a scenes_hloc "
             f"checkpoint of that variant. Pass its path as conf model.weights, e.g. "
             f"get_conf('matchformer_{variant}', weights='/path/to/{file}'), or with the CLI's --weights flag. "
