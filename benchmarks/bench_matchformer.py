@@ -155,7 +155,7 @@ def start_report(args):
     peaks = {"fp32": matmul_peak(device, torch.float32), "bf16": matmul_peak(device, torch.bfloat16)}
     print(f"device {device} ({torch.get_num_threads()} threads), torch {torch.__version__}, pair {WIDTH}x{HEIGHT}; "
           f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
-    print(f"{'variant':<10} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} "
+    print(f"{'variant':<12} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} "
           f"{'GFLOP/s':>8} {'% peak':>7} {'+mem MiB':>9} {'matches':>8} {'agree':>6}")
     return device, pair, peaks
 
@@ -170,7 +170,7 @@ def report_modes(variant, kind, build, pair, device, peaks, args):
         seconds, memory, outputs[mode] = time_forward(matcher, pair, device, args.runs)
         agree = agreement(outputs["fp32"], outputs[mode]) if mode == "bf16" else 1.0
         rate = flops / seconds / 1e9
-        print(f"{variant:<10} {kind:<8} {'exact' if mode == 'fp32' else 'fast':<5} {params:>11,} "
+        print(f"{variant:<12} {kind:<8} {'exact' if mode == 'fp32' else 'fast':<5} {params:>11,} "
               f"{flops / 1e9:>7.1f} {seconds:>7.3f} {rate:>8.1f} {100 * rate / peaks[mode]:>6.1f}% "
               f"{memory / 2 ** 20:>9.0f} {len(outputs[mode]['scores']):>8} {100 * agree:>5.1f}%", flush=True)
         if args.profile:

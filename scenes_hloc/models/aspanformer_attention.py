@@ -21,7 +21,12 @@ class LayerNorm2d(nn.Module):
         self.eps = eps
 
     def forward(self, x):
-        """x: [N, C, H, W] -> [N, C, H, W]."""
+        """x: [N, C, H, W] -> [N, C, H, W] float32.
+
+        Computed in float32 whatever the input: autocast leaves mean/std in the input's dtype, and a bfloat16
+        std here moves enough coarse matches in fast mode to cost ~4 % of them (outdoor config).
+        """
+        x = x.float()
         mean = x.mean(1, keepdim=True)
         std = x.std(1, keepdim=True)
         return self.affine[:, None, None] * (x - mean) / (std + self.eps) + self.bias[:, None, None]
@@ -56,6 +61,37 @@ def sample_offsets(samples_per_axis):
 def min_pool(mask, size):
     """[N, H, W] bool -> [N, H/s0, W/s1]: a pooled cell is valid only if all its cells are."""
     return -F.max_pool2d(-mask[:, None].float(), size, size)[:, 0] > 0.5
+
+
+def bilinear_heads(table, grid):
+    """Per-head ``F.grid_sample(..., "bilinear", "zeros", align_corners=False)`` of channel rows.
+
+    table: [N, H, W, heads, F] (per cell and head, F features); grid: [N, G, S, 2] normalised (x, y) in
+    [-1, 1]. Returns [N, heads, G, S, F], the layout the per-head products read without a copy.
+    The four corners are gathered and weighted by one ``embedding_bag``: several times faster on CPU than
+    grid_sample, whose kernel walks the channels of every sample one by one. Same arithmetic up to the
+    order of the four-term sums; differentiable in table and grid.
+    """
+    n, height, width, heads, features = table.shape
+    size = grid.new_tensor([width, height])
+    pixel = ((grid + 1) * size - 1) / 2
+    corner = pixel.floor()
+    frac = pixel - corner
+    corner = corner.long()
+    x0, y0, fx, fy = corner[..., 0], corner[..., 1], frac[..., 0], frac[..., 1]
+    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)
+    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    weights = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    inside = (xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)
+    batch = torch.arange(n, device=grid.device).view(n, 1, 1, 1) * (height * width)
+    cell = torch.where(inside, batch + ys * width + xs, 0)
+    # bags ordered (n, head, group, sample): row (cell, head) of the table
+    index = cell[:, None] * heads + torch.arange(heads, device=grid.device).view(1, heads, 1, 1, 1)
+    weights = torch.where(inside, weights, 0).to(table.dtype)[:, None].expand(index.shape)
+    # contiguous rows: the embedding_bag kernel is ~10x slower on strided ones
+    rows = table.reshape(-1, features).contiguous()
+    sampled = F.embedding_bag(index.reshape(-1, 4), rows, per_sample_weights=weights.reshape(-1, 4), mode="sum")
+    return sampled.reshape(n, heads, *grid.shape[1:-1], features)
 
 
 class HierachicalAttention(nn.Module):
@@ -125,19 +161,16 @@ class HierachicalAttention(nn.Module):
         head_dim = channels // self.num_heads
         samples = self.sample_offset.shape[0]
         groups = (h // g) * (w // g)
-        # sample positions [N, groups, R², 2]; cell j covers [j, j+1) so grid_sample's align_corners=False fits
+        # sample positions [N, groups, R², 2] in key cells; cell j covers [j, j+1) (align_corners=False)
         centre = centre.flatten(2).transpose(1, 2)[:, :, None]
         span = span.flatten(2).transpose(1, 2)[:, :, None]
         position = centre + self.sample_offset.to(centre.dtype) * span
         grid = position / position.new_tensor([wk / 2, hk / 2]) - 1
-        # keys and values in one pass; channels-last input makes grid_sample gather whole channel vectors
-        # (about twice as fast) and leaves the samples as [N, groups, R², 2C] rows for the products below
-        source = torch.cat([key, value], 1).contiguous(memory_format=torch.channels_last)
-        sampled = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        sampled = sampled.permute(0, 2, 3, 1).reshape(n, groups, samples, 2, self.num_heads, head_dim)
-        # [N, heads, groups, R², D]
-        keys = sampled[:, :, :, 0].permute(0, 3, 1, 2, 4)
-        values = sampled[:, :, :, 1].permute(0, 3, 1, 2, 4)
+        # keys and values of each head sampled in one pass: [N, heads, groups, R², 2D]
+        table = torch.cat([key.reshape(n, self.num_heads, head_dim, hk, wk),
+                           value.reshape(n, self.num_heads, head_dim, hk, wk)], 2).permute(0, 3, 4, 1, 2)
+        sampled = bilinear_heads(table, grid)
+        keys, values = sampled[..., :head_dim], sampled[..., head_dim:]
         # queries grouped: [N, heads, groups, g², D], group-major then row-major inside the group
         grouped = query.reshape(n, self.num_heads, head_dim, h // g, g, w // g, g).permute(0, 1, 3, 5, 4, 6, 2)
         grouped = grouped.reshape(n, self.num_heads, groups, g * g, head_dim)
