@@ -22,7 +22,7 @@ def _config(collection, output, steps=4, **overrides):
                 {"collection": str(collection), "supervision": "depth", "weight": 1.0}]},
             "optim": {"steps": steps, "batch_size": 2}, "schedule": {"checkpoint_every": 2, "log_every": 1}}
     for section, values in overrides.items():
-        conf[section].update(values)
+        conf.setdefault(section, {}).update(values)
     return conf
 
 
@@ -77,7 +77,7 @@ def test_torchrun_trains_two_cpu_ranks_in_sync(indoor_320, tmp_path):
 
 def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
     torch.manual_seed(0)
-    network, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
+    network, _, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
     network.train()
     dataset = PairDataset(indoor_320 / "images", parse_pairs(indoor_320 / "pairs-train.txt")[:2], "pose",
                           model=indoor_320 / "sparse", image_size=[160, 128])
@@ -140,3 +140,45 @@ def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_mode
     _, header = read_checkpoint(output / "last.pt")
     assert header["meta"]["bootstrap_files"] == {"0": str(refreshed)}
     assert len(bootstrap.read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
+
+
+def test_aspanformer_fine_tunes_with_its_flow_loss(indoor_320, tmp_path):
+    """ASpanFormer through the same loop: pose pairs (flow on the pseudo ground truth) mixed with depth pairs
+    (flow on the ground truth); its checkpoint loads into the aspanformer conf."""
+    output = tmp_path / "aspan"
+    final = trainer.main(_config(indoor_320, output, steps=2, model={"conf": "aspanformer_indoor"},
+                                 loss={"coarse_loss": "focal"}))
+    train = [r for r in _log(output) if r["kind"] == "train"]
+    assert len(train) == 2 and all(r["flow"] > 0 and torch.isfinite(torch.tensor(r["loss"])) for r in train)
+    _, header = read_checkpoint(final)
+    assert header["arch"] == "aspanformer" and header["variant"] == "indoor"
+    matcher = load_model(get_conf("aspanformer_indoor", weights=str(final))["model"], "cpu")
+    assert matcher.checkpoint_header["meta"]["step"] == 2
+
+
+def test_aspanformer_flow_loss_follows_the_pseudo_ground_truth(indoor_320):
+    torch.manual_seed(0)
+    conf = trainer.load_config(_config(indoor_320, "unused", model={"conf": "aspanformer_indoor"}))
+    network, arch, _ = trainer.build_network(conf)
+    network.train()
+    dataset = PairDataset(indoor_320 / "images", parse_pairs(indoor_320 / "pairs-train.txt")[:2], "pose",
+                          model=indoor_320 / "sparse", image_size=[160, 128])
+    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
+    for key in ("F", "K0", "K1", "T_0to1"):
+        batch[key] = batch[key].float()
+    no_autocast = torch.autocast("cpu", enabled=False)
+    loss, terms = trainer.training_loss(network, batch, conf["loss"], no_autocast)
+    assert arch == "aspanformer" and terms["flow"] > 0 and "coarse_gt" not in terms
+    loss.backward()
+    decoder = network.loftr_coarse.layers[0].flow_decoder[0].weight
+    assert decoder.grad is not None and decoder.grad.abs().sum() > 0
+    flow = terms["flow"].item()
+    without, terms = trainer.training_loss(network, batch, {**conf["loss"], "flow_weight": 0.0}, no_autocast)
+    assert terms["flow"] == 0 and without.item() == pytest.approx(loss.item() - flow, rel=1e-4)
+
+
+def test_input_size_that_does_not_fit_the_network_fails_before_training(indoor_320, tmp_path):
+    conf = _config(indoor_320, tmp_path / "run", model={"conf": "aspanformer_indoor"},
+                   data={"image_size": [160, 120]})
+    with pytest.raises(ConfigError, match="160x120 does not fit model.conf 'aspanformer_indoor'.*multiples of 32"):
+        trainer.main(conf)

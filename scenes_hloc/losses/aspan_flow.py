@@ -24,16 +24,17 @@ def direction_loss(flow, b_ids, source_ids, target_ids, source_width, target_wid
     return (log_var + torch.exp(-log_var) * (target - predicted[..., :2]) ** 2).mean((1, 2))
 
 
-def flow_loss(data, weight=FLOW_WEIGHT):
+def flow_loss(data, weight=FLOW_WEIGHT, pairs=None):
     """Total flow loss of a forward's data dict (scalar).
 
-    Reads predict_flow = (flow0 [layers, N, H0c, W0c, 4], flow1 [layers, N, H1c, W1c, 4]), the ground
-    truth spv_b_ids, spv_i_ids, spv_j_ids [M] and hw0_c, hw1_c. As in the released training code the
+    Reads predict_flow = (flow0 [layers, N, H0c, W0c, 4], flow1 [layers, N, H1c, W1c, 4]), hw0_c, hw1_c and
+    the coarse pairs ``pairs`` = (b_ids, i_ids, j_ids) [M] — by default the ground truth spv_b_ids,
+    spv_i_ids, spv_j_ids; SCENES passes its pseudo ground truth. As in the released training code the
     weight is applied twice (per layer and to the sum), so each layer counts ``weight²`` times the mean
-    of its two directions. Zero (still attached to the graph) without ground-truth pairs.
+    of its two directions. Zero (still attached to the graph) without pairs.
     """
     flow0, flow1 = data["predict_flow"]
-    b_ids, i_ids, j_ids = data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"]
+    b_ids, i_ids, j_ids = pairs if pairs is not None else (data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"])
     if len(b_ids) == 0:
         return 0.0 * (flow0.sum() + flow1.sum())
     width0, width1 = data["hw0_c"][1], data["hw1_c"][1]

@@ -80,6 +80,17 @@ def size_problem(height, width, coarsest_level):
     return None
 
 
+def build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None):
+    """(network, checkpoint header or None): the raw network of a variant, its coarse-matching config
+    updated by ``coarse`` (training options), with the checkpoint ``weights`` loaded (None: random init)."""
+    config = network_config(variant, match_threshold, border_rm)
+    config["coarse"].update(coarse or {})
+    network = ASpanFormer(config)
+    header = (load_weights(network, weights, ARCH, variant, ignore=CONSTANT_KEYS, optional=OPTIONAL_KEYS)
+              if weights else None)
+    return network, header
+
+
 class ASpanFormer(nn.Module):
     """The network; state-dict keys equal the official ones without ``matcher.``."""
 
@@ -95,6 +106,10 @@ class ASpanFormer(nn.Module):
         self.loftr_fine = FineTransformer(config["fine_transformer"])
         self.fine_matching = FineMatching()
 
+    def size_problem(self, height, width):
+        """Why the network cannot take an (height, width) image, or None."""
+        return size_problem(height, width, self.coarsest_level)
+
     def forward(self, data):
         """data: image0 [N, 1, H0, W0], image1 [N, 1, H1, W1] in [0, 1] (sizes: see the module doc);
         optional coarse padding masks mask0 [N, H0/8, W0/8], mask1 [N, H1/8, W1/8] (True = valid, both
@@ -108,7 +123,7 @@ class ASpanFormer(nn.Module):
         """
         image0, image1 = data["image0"], data["image1"]
         for name, image in (("image0", image0), ("image1", image1)):
-            problem = size_problem(*image.shape[2:], self.coarsest_level)
+            problem = self.size_problem(*image.shape[2:])
             if problem:
                 raise ValueError(f"ASpanFormer cannot take {name} of size {tuple(image.shape[2:])}: {problem}; "
                                  f"the Matcher wrapper resizes/pads any image to a valid size")
@@ -199,9 +214,8 @@ class Matcher(nn.Module):
         self.conf = conf = merge(self.default_conf, conf, source="aspanformer model conf")
         check_conf(conf, "ASpanFormer", VARIANTS, missing_weights_message)
         variant = conf["variant"]
-        self.net = ASpanFormer(network_config(variant, conf["match_threshold"], conf["border_rm"]))
-        self.checkpoint_header = load_weights(self.net, conf["weights"], ARCH, variant,
-                                              ignore=CONSTANT_KEYS, optional=OPTIONAL_KEYS)
+        self.net, self.checkpoint_header = build_network(variant, conf["weights"], conf["match_threshold"],
+                                                         conf["border_rm"])
         # oneDNN convolutions are fastest on channels-last tensors (same math, other memory order)
         self.net.eval().to(memory_format=torch.channels_last)
 

@@ -159,7 +159,6 @@ class HierachicalAttention(nn.Module):
         hk, wk = key.shape[2:]
         g = self.group_size
         head_dim = channels // self.num_heads
-        samples = self.sample_offset.shape[0]
         groups = (h // g) * (w // g)
         # sample positions [N, groups, R², 2] in key cells; cell j covers [j, j+1) (align_corners=False)
         centre = centre.flatten(2).transpose(1, 2)[:, :, None]

@@ -58,6 +58,16 @@ def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
     }
 
 
+def build_network(variant, weights=None, match_threshold=0.2, border_rm=0, tile_tokens=4096, coarse=None):
+    """(network, checkpoint header or None): the raw network of a variant, its coarse-matching config
+    updated by ``coarse`` (training options), with the checkpoint ``weights`` loaded (None: random init)."""
+    config = network_config(variant, match_threshold, border_rm, tile_tokens)
+    config["coarse"].update(coarse or {})
+    network = MatchFormer(config)
+    header = load_weights(network, weights, ARCH, variant, candidates=variant_shapes()) if weights else None
+    return network, header
+
+
 class MatchFormer(nn.Module):
     """The network; state-dict keys equal the official ones without ``matcher.``."""
 
@@ -68,6 +78,11 @@ class MatchFormer(nn.Module):
         self.coarse_matching = CoarseMatching(config["coarse"])
         self.fine_preprocess = FinePreprocess(config["fine_preprocess"])
         self.fine_matching = FineMatching()
+
+    @staticmethod
+    def size_problem(height, width):
+        """Why the network cannot take an (height, width) image, or None."""
+        return "H and W must be multiples of 8" if height % 8 or width % 8 else None
 
     def forward(self, data):
         """data: image0, image1 [N, 1, H, W] in [0, 1], equal sizes, multiples of 8; optional coarse
@@ -81,8 +96,9 @@ class MatchFormer(nn.Module):
         if image0.shape != image1.shape:
             raise ValueError(f"MatchFormer needs equal image sizes, got {tuple(image0.shape)} and "
                              f"{tuple(image1.shape)}; the Matcher wrapper pads pairs to a common size")
-        if image0.shape[2] % 8 or image0.shape[3] % 8:
-            raise ValueError(f"MatchFormer needs image sizes that are multiples of 8, got {tuple(image0.shape[2:])}")
+        problem = self.size_problem(*image0.shape[2:])
+        if problem:
+            raise ValueError(f"MatchFormer cannot take images of size {tuple(image0.shape[2:])}: {problem}")
         n = image0.shape[0]
         data.update(bs=n, hw0_i=image0.shape[2:], hw1_i=image1.shape[2:])
         feat_c, feat_f = self.backbone(torch.cat([image0, image1]))
@@ -176,8 +192,8 @@ class Matcher(nn.Module):
         self.conf = conf = merge(self.default_conf, conf, source="matchformer model conf")
         check_conf(conf, "MatchFormer", VARIANTS, missing_weights_message)
         variant = conf["variant"]
-        self.net = MatchFormer(network_config(variant, conf["match_threshold"], conf["border_rm"], conf["tile_tokens"]))
-        self.checkpoint_header = load_weights(self.net, conf["weights"], ARCH, variant, candidates=variant_shapes())
+        self.net, self.checkpoint_header = build_network(variant, conf["weights"], conf["match_threshold"],
+                                                         conf["border_rm"], conf["tile_tokens"])
         self.net.eval()
 
     @torch.inference_mode()

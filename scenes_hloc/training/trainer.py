@@ -2,7 +2,9 @@
 
 One loop serves every supervision mode. Each batch mixes pairs of the configured datasets by
 their weights; per sample, F-supervised pairs (``pose`` / ``bootstrap``) get the epipolar losses
-``(1 - λ)·coarse + λ·fine`` and ``depth`` pairs the original correspondence losses. Batches are a
+``(1 - λ)·coarse + λ·fine`` and ``depth`` pairs the original correspondence losses; ASpanFormer adds its
+flow loss on the ground-truth coarse pairs of depth samples and on the pseudo ground truth (the selected
+on-line cells) of F-supervised ones. Batches are a
 pure function of (seed, step, rank), so a resumed run sees exactly the batches it would have seen.
 Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel.
 """
@@ -22,10 +24,9 @@ from .. import logger
 from ..data.pairs_dataset import PairDataset
 from ..io import atomic_write
 from ..io.pairs import parse_pairs, write_pairs
-from ..losses import correspondence, epipolar
-from ..models import get_conf
-from ..models.checkpoint import checkpoint_payload, load_weights, read_checkpoint, write_checkpoint
-from ..models.matchformer import ARCH, MatchFormer, network_config, variant_shapes
+from ..losses import aspan_flow, correspondence, epipolar
+from ..models import aspanformer, get_conf, matchformer
+from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..viz import plot_curves
 from . import bootstrap, distributed
 
@@ -36,7 +37,7 @@ defaults = {
         "conf": "matchformer_lite_la",  # matcher conf of the architecture (scenes_hloc.models.confs)
         "weights": None,  # base checkpoint (official or scenes_hloc); None = random init (pre-training)
         "train_pad_num_gt_min": 200,  # LoFTR's ground-truth pads per batch (depth supervision)
-        "train_coarse_percent": 0.2,
+        "train_coarse_percent": None,  # share of coarse candidates refined in training; None: the network's
     },
     "data": {
         "image_size": [640, 480],  # every input resized to [W, H] ...
@@ -45,7 +46,8 @@ defaults = {
         "train": [],  # datasets, see DATASET_DEFAULTS
         "eval": None,  # {"collection", "images", "model", "pairs", "max_pairs", "epi_threshold"}
     },
-    "loss": {**epipolar.defaults, "correspondence": dict(correspondence.defaults)},
+    "loss": {**epipolar.defaults, "flow_weight": aspan_flow.FLOW_WEIGHT,  # ASpanFormer's flow loss
+             "correspondence": dict(correspondence.defaults)},
     "optim": {
         "lr": 1e-4, "weight_decay": 0.01, "betas": [0.9, 0.999],
         "warmup_steps": 0, "warmup_start": 0.1,  # linear warm-up from warmup_start·lr
@@ -142,19 +144,35 @@ class MixtureBatches(torch.utils.data.Sampler):
         return self.stop - self.start
 
 
+# the architectures the trainer builds: module with ARCH, build_network(variant, weights, ...)
+TRAINABLE = {matchformer.ARCH: matchformer, aspanformer.ARCH: aspanformer}
+
+
 def build_network(conf):
-    """The raw MatchFormer network of the conf's variant, with base weights if given."""
+    """(raw network, arch, variant) of the conf's matcher, with the base weights if given."""
     matcher = get_conf(conf["model"]["conf"])["model"]
-    if matcher["name"] != ARCH:
-        raise config_io.ConfigError(f"model.conf '{conf['model']['conf']}' is not a MatchFormer conf; "
-                                    "the trainer supports the MatchFormer variants.")
-    net_conf = network_config(matcher["variant"], matcher.get("match_threshold", 0.2), matcher.get("border_rm", 0))
-    net_conf["coarse"].update(train_pad_num_gt_min=conf["model"]["train_pad_num_gt_min"],
-                              train_coarse_percent=conf["model"]["train_coarse_percent"])
-    network = MatchFormer(net_conf)
-    if conf["model"]["weights"]:
-        load_weights(network, conf["model"]["weights"], ARCH, matcher["variant"], candidates=variant_shapes())
-    return network, matcher["variant"]
+    if matcher["name"] not in TRAINABLE:
+        raise config_io.ConfigError(f"model.conf '{conf['model']['conf']}' is a {matcher['name']} conf; the trainer "
+                                    f"trains {' and '.join(TRAINABLE)} confs.")
+    coarse = {"train_pad_num_gt_min": conf["model"]["train_pad_num_gt_min"]}
+    if conf["model"]["train_coarse_percent"] is not None:
+        coarse["train_coarse_percent"] = conf["model"]["train_coarse_percent"]
+    options = {key: matcher[key] for key in ("match_threshold", "border_rm") if key in matcher}
+    network, _ = TRAINABLE[matcher["name"]].build_network(matcher["variant"], conf["model"]["weights"],
+                                                          coarse=coarse, **options)
+    return network, matcher["name"], matcher["variant"]
+
+
+def check_input_size(conf, network):
+    """Fail before training when the configured input size does not fit the network."""
+    if conf["data"]["image_size"] is not None:
+        width, height = conf["data"]["image_size"]
+    else:
+        width = height = conf["data"]["resize_max"]
+    problem = network.size_problem(height, width)
+    if problem:
+        raise config_io.ConfigError(f"data input size {width}x{height} does not fit model.conf "
+                                    f"'{conf['model']['conf']}': {problem}")
 
 
 def _schedule(conf):
@@ -198,6 +216,7 @@ def training_loss(network, batch, loss_conf, autocast):
         network(data)
 
     terms, total = {}, 0.0
+    flow_pairs = []  # ASpanFormer: coarse pairs its flow predictions must point along
     epipolar_rows = batch["epipolar"].bool()
     if epipolar_rows.any():
         cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
@@ -209,6 +228,7 @@ def training_loss(network, batch, loss_conf, autocast):
         target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
         rows &= epipolar_rows[:, None]
         coarse = epipolar.coarse_epipolar_loss(data["conf_matrix"], target, rows, loss_conf)
+        flow_pairs.append((target & rows[..., None]).nonzero(as_tuple=True))
         predicted = epipolar_rows[data["m_bids"]]
         reach = (data["W"] // 2) * batch["image1"].shape[2] / data["hw1_f"][0]  # fine window radius (px)
         fine = epipolar.fine_epipolar_loss(data["mkpts0_f"][predicted], data["mkpts1_f"][predicted], Fm,
@@ -219,6 +239,13 @@ def training_loss(network, batch, loss_conf, autocast):
         depth_loss, depth_terms = correspondence.total_loss(data, loss_conf["correspondence"])
         total = total + depth_loss
         terms.update(depth_terms)
+        flow_pairs.append((data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"]))
+    if "predict_flow" in data:
+        pairs = [torch.cat(ids) for ids in zip(*flow_pairs)] if flow_pairs else [data["b_ids"][:0]] * 3
+        flow = aspan_flow.flow_loss({**data, "predict_flow": [f.float() for f in data["predict_flow"]]},
+                                    loss_conf["flow_weight"], pairs)
+        total = total + flow
+        terms["flow"] = flow.detach()
     terms["matches"] = torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))
     return total, terms
 
@@ -235,9 +262,14 @@ class TrainingObjective(torch.nn.Module):
         return training_loss(self.network, batch, self.loss_conf, self.autocast)
 
 
-def _training_state(network, variant, conf, optimizer, scheduler, step):
-    state = checkpoint_payload(network, ARCH, variant, {"matcher_conf": conf["model"]["conf"]},
-                               {"step": step, "seed": conf["seed"]})
+def _weights_payload(network, identity, conf, step):
+    """Package checkpoint of the network; identity = (arch, variant)."""
+    return checkpoint_payload(network, *identity, {"matcher_conf": conf["model"]["conf"]},
+                              {"step": step, "seed": conf["seed"]})
+
+
+def _training_state(network, identity, conf, optimizer, scheduler, step):
+    state = _weights_payload(network, identity, conf, step)
     state.update(optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=torch.get_rng_state())
     return state
 
@@ -285,7 +317,9 @@ def main(config, resume=False, device=None):
     output = Path(conf["output"])
     output.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(conf["seed"] + rank)
-    network, variant = build_network(conf)
+    network, arch, variant = build_network(conf)
+    check_input_size(conf, network)
+    identity = (arch, variant)
     network.to(device).train()
     optimizer = torch.optim.AdamW(network.parameters(), lr=conf["optim"]["lr"], betas=tuple(conf["optim"]["betas"]),
                                   weight_decay=conf["optim"]["weight_decay"])
@@ -356,14 +390,13 @@ def main(config, resume=False, device=None):
                     log.write(json.dumps(record) + "\n")
                 progress.set_postfix(loss=f"{record['loss']:.3f}", matches=f"{record['matches']:.0f}")
             if step % conf["schedule"]["checkpoint_every"] == 0 or step == stop:
-                _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size)
+                _checkpoint(conf, network, identity, optimizer, scheduler, step, output, bootstrap_files, world_size)
         if conf["schedule"]["bootstrap_every"] and step < steps:
             bootstrap_files = refresh_bootstrap(conf, output / "last.pt", step, output)
-            _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size)
+            _checkpoint(conf, network, identity, optimizer, scheduler, step, output, bootstrap_files, world_size)
     final = output / "model.pt"
     if distributed.is_main():
-        write_checkpoint(final, checkpoint_payload(network, ARCH, variant, {"matcher_conf": conf["model"]["conf"]},
-                                                   {"step": step, "seed": conf["seed"]}))
+        write_checkpoint(final, _weights_payload(network, identity, conf, step))
         plot_log(output)
         logger.info("Final weights in %s", final)
     distributed.barrier()
@@ -382,11 +415,11 @@ def parameters_in_sync(network, world_size):
     return bool(difference == 0)
 
 
-def _checkpoint(conf, network, variant, optimizer, scheduler, step, output, bootstrap_files, world_size):
+def _checkpoint(conf, network, identity, optimizer, scheduler, step, output, bootstrap_files, world_size):
     in_sync = parameters_in_sync(network, world_size)
     if not distributed.is_main():
         return
-    state = _training_state(network, variant, conf, optimizer, scheduler, step)
+    state = _training_state(network, identity, conf, optimizer, scheduler, step)
     state["meta"]["bootstrap_files"] = {str(k): str(v) for k, v in bootstrap_files.items()}
     write_checkpoint(output / "last.pt", state)
     record = {"kind": "checkpoint", "step": step, "ranks_in_sync": in_sync, "world_size": world_size}
