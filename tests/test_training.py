@@ -26,6 +26,16 @@ def _config(collection, output, steps=4, **overrides):
     return conf
 
 
+def _pose_batch(collection):
+    """Two pose-supervised training pairs of the collection at 160x128, as the loader collates them."""
+    dataset = PairDataset(collection / "images", parse_pairs(collection / "pairs-train.txt")[:2], "pose",
+                          model=collection / "sparse", image_size=[160, 128])
+    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
+    for key in ("F", "K0", "K1", "T_0to1"):
+        batch[key] = batch[key].float()
+    return batch
+
+
 def _log(output):
     return [json.loads(line) for line in (output / "log.jsonl").read_text().splitlines()]
 
@@ -79,11 +89,7 @@ def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
     torch.manual_seed(0)
     network, _, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
     network.train()
-    dataset = PairDataset(indoor_320 / "images", parse_pairs(indoor_320 / "pairs-train.txt")[:2], "pose",
-                          model=indoor_320 / "sparse", image_size=[160, 128])
-    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
-    for key in ("F", "K0", "K1", "T_0to1"):
-        batch[key] = batch[key].float()
+    batch = _pose_batch(indoor_320)
     no_autocast = torch.autocast("cpu", enabled=False)
     base = {**trainer.defaults["loss"]}
     coarse_only, terms = trainer.training_loss(network, batch, {**base, "lambda": 0.0}, no_autocast)
@@ -161,11 +167,7 @@ def test_aspanformer_flow_loss_follows_the_pseudo_ground_truth(indoor_320):
     conf = trainer.load_config(_config(indoor_320, "unused", model={"conf": "aspanformer_indoor"}))
     network, arch, _ = trainer.build_network(conf)
     network.train()
-    dataset = PairDataset(indoor_320 / "images", parse_pairs(indoor_320 / "pairs-train.txt")[:2], "pose",
-                          model=indoor_320 / "sparse", image_size=[160, 128])
-    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
-    for key in ("F", "K0", "K1", "T_0to1"):
-        batch[key] = batch[key].float()
+    batch = _pose_batch(indoor_320)
     no_autocast = torch.autocast("cpu", enabled=False)
     loss, terms = trainer.training_loss(network, batch, conf["loss"], no_autocast)
     assert arch == "aspanformer" and terms["flow"] > 0 and "coarse_gt" not in terms
