@@ -1,5 +1,5 @@
 """Deterministic weights for the parity tests (MatchFormer, ASpanFormer): fill rule B of
-shared/reference/matchers.md (splitmix64)."""
+shared/reference/matchers.md (splitmix64), and what both parity tests share."""
 import json
 from pathlib import Path
 
@@ -103,3 +103,12 @@ def forced_pairs(ref, data):
         mkpts1_c=torch.stack([j_ids % width, j_ids // width], 1) * scale,
         mconf=data["conf_matrix"][0, i_ids, j_ids])
     return forced
+
+
+def assert_close(actual, reference, atol, what):
+    """Max-abs comparison of an output with its stored reference, naming the output on failure."""
+    actual = np.asarray(actual, dtype=np.float64)
+    reference = np.asarray(reference, dtype=np.float64)
+    assert actual.shape == reference.shape, f"{what}: shape {actual.shape} vs {reference.shape}"
+    error = np.abs(actual - reference).max() if actual.size else 0.0
+    assert error <= atol, f"{what}: max |diff| {error:.3g} > {atol:.3g}"

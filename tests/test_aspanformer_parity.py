@@ -7,23 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from matchformer_fill import PARITY, checksum, expected_checksum, forced_pairs, rule_b_base, rule_b_state_dict
-from scenes_hloc.models.aspanformer import ASpanFormer, CONSTANT_KEYS, OPTIONAL_KEYS, network_config
-from scenes_hloc.models.checkpoint import load_weights
+from matchformer_fill import (PARITY, assert_close, checksum, expected_checksum, forced_pairs, rule_b_base,
+                              rule_b_state_dict)
+from scenes_hloc.models.aspanformer import build_network
 
 pytestmark = pytest.mark.skipif(not PARITY.is_dir(), reason=f"parity data folder {PARITY} not found (needs shared/ beside the repo)")
 
 VARIANTS = ["indoor", "outdoor"]
 # the two ASpanFormer manifests are identical; the checksums are stored under the outdoor name
 CHECKSUM_NAME = "aspanformer_outdoor"
-
-
-def assert_close(actual, reference, atol, what):
-    actual = np.asarray(actual, dtype=np.float64)
-    reference = np.asarray(reference, dtype=np.float64)
-    assert actual.shape == reference.shape, f"{what}: shape {actual.shape} vs {reference.shape}"
-    error = np.abs(actual - reference).max() if actual.size else 0.0
-    assert error <= atol, f"{what}: max |diff| {error:.3g} > {atol:.3g}"
 
 
 def assert_features(actual, reference, what):
@@ -37,8 +29,8 @@ def run(request, tmp_path_factory):
     reference = dict(np.load(PARITY / f"aspanformer_{variant}.ruleB.npz"))
     path = tmp_path_factory.mktemp(variant) / f"{variant}.ckpt"
     torch.save({"state_dict": rule_b_state_dict(f"aspanformer_{variant}"), "epoch": 0}, path)
-    net = ASpanFormer(network_config(variant, thr=float(reference["coarse_thr"]))).eval()
-    load_weights(net, path, "aspanformer", variant, ignore=CONSTANT_KEYS, optional=OPTIONAL_KEYS)
+    net, _ = build_network(variant, path, match_threshold=float(reference["coarse_thr"]))
+    net.eval()
     captured = {}
     hooks = [getattr(net, name).register_forward_hook(
         lambda module, inputs, output, name=name: captured.__setitem__(name, output))

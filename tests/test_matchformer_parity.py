@@ -3,21 +3,13 @@ import numpy as np
 import pytest
 import torch
 
-from matchformer_fill import PARITY, checksum, expected_checksum, forced_pairs, rule_b_base, rule_b_state_dict
-from scenes_hloc.models.checkpoint import load_weights
-from scenes_hloc.models.matchformer import MatchFormer, network_config
+from matchformer_fill import (PARITY, assert_close, checksum, expected_checksum, forced_pairs, rule_b_base,
+                              rule_b_state_dict)
+from scenes_hloc.models.matchformer import build_network
 
 pytestmark = pytest.mark.skipif(not PARITY.is_dir(), reason=f"parity data folder {PARITY} not found (needs shared/ beside the repo)")
 
 VARIANTS = ["lite_la", "large_la", "lite_sea", "large_sea"]
-
-
-def assert_close(actual, reference, atol, what):
-    actual = np.asarray(actual, dtype=np.float64)
-    reference = np.asarray(reference, dtype=np.float64)
-    assert actual.shape == reference.shape, f"{what}: shape {actual.shape} vs {reference.shape}"
-    error = np.abs(actual - reference).max() if actual.size else 0.0
-    assert error <= atol, f"{what}: max |diff| {error:.3g} > {atol:.3g}"
 
 
 @pytest.fixture(scope="module", params=VARIANTS)
@@ -28,8 +20,8 @@ def run(request, tmp_path_factory):
     reference = dict(np.load(PARITY / f"{name}.ruleB.npz"))
     path = tmp_path_factory.mktemp(name) / "official-layout.ckpt"
     torch.save(rule_b_state_dict(name), path)
-    net = MatchFormer(network_config(variant, thr=float(reference["coarse_thr"]))).eval()
-    load_weights(net, path, "matchformer", variant)
+    net, _ = build_network(variant, path, match_threshold=float(reference["coarse_thr"]))
+    net.eval()
     data = {"image0": torch.from_numpy(reference["image0"]), "image1": torch.from_numpy(reference["image1"])}
     with torch.inference_mode():
         net(data)
