@@ -56,7 +56,7 @@ def _match(args):
 
 def _demo(args):
     from .pipelines import demo
-    demo.main(args.output, ablation=args.ablation, steps=args.steps)
+    demo.main(args.output, ablation=args.ablation, steps=args.steps, lr=args.lr)
 
 
 def _prepare_euroc(args):
@@ -186,7 +186,8 @@ def build_parser():
     demo.add_argument("--output", type=Path, help="output folder (default: a fresh temporary folder)")
     demo.add_argument("--ablation", choices=["no-argmax", "lambda0", "lambda1", "theta1"],
                       help="also fine-tune with this loss variant and add its row")
-    demo.add_argument("--steps", type=int, help="fine-tuning steps per adapted row (default 300)")
+    demo.add_argument("--steps", type=int, help="fine-tuning steps of every adapted row and the control (default 250)")
+    demo.add_argument("--lr", type=float, help="their learning rate (default 3e-5)")
     demo.set_defaults(run=_demo)
 
     from .data import euroc, san_francisco

@@ -68,14 +68,14 @@ def render(name, output, seed, num_images):
     return synthetic.main(domain, output) if not (output / "sparse").exists() else output
 
 
-def finetune_config(output, datasets, loss=None, steps=None):
+def finetune_config(output, datasets, loss=None, steps=None, lr=None):
     return {
         "seed": conf["seed"], "output": str(output),
         "model": {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt"),
                   "train_pad_num_gt_min": 100},
         "data": {"image_size": conf["image_size"], "train": datasets},
         "loss": {**conf["loss"], **(loss or {})},
-        "optim": {"lr": conf["lr"], "weight_decay": 0.01, "batch_size": conf["batch_size"],
+        "optim": {"lr": lr or conf["lr"], "weight_decay": 0.01, "batch_size": conf["batch_size"],
                   "steps": steps or conf["steps"], "warmup_steps": 20, "grad_clip": 0.5, "precision": "bf16"},
         "schedule": {"checkpoint_every": 125, "log_every": 10, "eval_every": 0},
     }
@@ -128,8 +128,10 @@ def table(results):
     return "\n".join(lines)
 
 
-def main(output=None, ablation=None, steps=None):
-    """Run the demo into ``output`` (default: a fresh temporary folder); returns the results dict."""
+def main(output=None, ablation=None, steps=None, lr=None):
+    """Run the demo into ``output`` (default: a fresh temporary folder); returns the results dict.
+
+    ``steps`` and ``lr`` replace conf's for every fine-tuning run (the adapted rows and the control)."""
     start = time.perf_counter()
     output = Path(output) if output is not None else Path(tempfile.mkdtemp(prefix="scenes-demo-"))
     output.mkdir(parents=True, exist_ok=True)
@@ -162,29 +164,28 @@ def main(output=None, ablation=None, steps=None):
     # 3. pose-supervised SCENES
     pose_run = output / "runs" / "scenes_pose"
     pose_weights = trainer.main(finetune_config(pose_run, [{"collection": str(drone), "supervision": "pose"}],
-                                                steps=steps), resume=True)
+                                                steps=steps, lr=lr), resume=True)
     results["scenes_pose"] = run_eval("scenes_pose", "scenes_base", pose_weights)
 
     # 4. bootstrapped SCENES: F from the base model's matches on the train pairs
     supervision = bootstrap.main(conf["bootstrap"], get_conf("scenes_base", weights=str(base_weights)),
                                  drone / "images", bootstrap_pairs, output / "bootstrap.h5")
     boot_run = output / "runs" / "scenes_bootstrap"
-    boot_weights = trainer.main(finetune_config(boot_run, [{"collection": str(drone), "supervision": "bootstrap",
-                                                            "pairs": str(bootstrap_pairs.resolve()),
-                                                            "bootstrap": str(supervision.resolve())}], steps=steps),
-                                resume=True)
+    boot_data = {"collection": str(drone), "supervision": "bootstrap", "pairs": str(bootstrap_pairs.resolve()),
+                 "bootstrap": str(supervision.resolve())}
+    boot_weights = trainer.main(finetune_config(boot_run, [boot_data], steps=steps, lr=lr), resume=True)
     results["scenes_bootstrap"] = run_eval("scenes_bootstrap", "scenes_base", boot_weights)
 
     # 4b. control: as many steps of source-domain training with the original losses
     control_run = output / "runs" / "source_control"
     control_weights = trainer.main(finetune_config(control_run, [{"collection": str(indoor), "supervision": "depth"}],
-                                                   loss={}, steps=steps), resume=True)
+                                                   loss={}, steps=steps, lr=lr), resume=True)
     results["source_control"] = run_eval("source_control", "scenes_base", control_weights)
 
     if ablation is not None:
         ablation_run = output / "runs" / f"scenes_pose_{ablation}"
         ablation_weights = trainer.main(finetune_config(ablation_run, [{"collection": str(drone), "supervision": "pose"}],
-                                                        loss=ABLATIONS[ablation], steps=steps), resume=True)
+                                                        loss=ABLATIONS[ablation], steps=steps, lr=lr), resume=True)
         results[f"scenes_pose_{ablation}"] = run_eval(f"scenes_pose_{ablation}", "scenes_base", ablation_weights)
 
     # 5. tables
