@@ -98,3 +98,18 @@ def test_network_rejects_unequal_sizes():
 def test_missing_weights_of_the_package_variant_points_at_its_checkpoints():
     with pytest.raises(ValueError, match="mini_la has no official checkpoint.*'scenes_base'"):
         Matcher({"variant": "mini_la"})
+
+
+def test_min_long_side_upscales_and_maps_points_back(lite_la_file, reference):
+    """min_long_side runs the network on the bilinearly upscaled pair; points come back in the given pixels."""
+    small = [torch.nn.functional.interpolate(torch.from_numpy(reference[key]), scale_factor=0.5, mode="area")
+             for key in ("image0", "image1")]
+    height, width = small[0].shape[2:]
+    conf = {"variant": "lite_la", "weights": str(lite_la_file), "match_threshold": 2e-6}
+    upscaled = Matcher({**conf, "min_long_side": 2 * width})({"image0": small[0], "image1": small[1]})
+    plain = Matcher(conf)({key: torch.nn.functional.interpolate(image, size=(2 * height, 2 * width), mode="bilinear")
+                           for key, image in zip(("image0", "image1"), small)})
+    assert len(upscaled["scores"]) > 10
+    for key in ("keypoints0", "keypoints1"):
+        np.testing.assert_allclose(upscaled[key].numpy(), (plain[key].numpy() + 0.5) / 2 - 0.5, atol=1e-4)
+    np.testing.assert_allclose(upscaled["scores"].numpy(), plain["scores"].numpy(), rtol=1e-5)

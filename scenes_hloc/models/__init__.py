@@ -33,11 +33,13 @@ confs = {
     # the package's own models (MatchFormer mini-LA, trained here, shipped in scenes_hloc/weights/):
     # the base pre-trained on synth_indoor, and the base after SCENES fine-tuning on synth_drone
     "scenes_base": {
-        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt")},
+        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt"),
+                  "min_long_side": 640},
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
     "scenes": {
-        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes.pt")},
+        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes.pt"),
+                  "min_long_side": 640},
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
     "sift": {

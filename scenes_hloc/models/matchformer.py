@@ -142,12 +142,17 @@ def to_grayscale(image):
     return (image * weights).sum(1, keepdim=True)
 
 
-def fit_to_multiple(image, multiple=8):
-    """Resize [N, 1, H, W] down to multiples of ``multiple`` (area filter) if needed.
+def fit_to_multiple(image, multiple=8, min_long_side=None):
+    """Resize [N, 1, H, W] to multiples of ``multiple``: down (area filter) if needed, or first up
+    (bilinear) so that the long side is at least ``min_long_side`` when that is given.
 
     Returns (image, (sx, sy)) with s = original size / new size per axis.
     """
     height, width = image.shape[2:]
+    factor = max(1.0, (min_long_side or 0) / max(height, width))
+    if factor > 1:
+        size = (round(height * factor) // multiple * multiple, round(width * factor) // multiple * multiple)
+        return F.interpolate(image, size=size, mode="bilinear", align_corners=False), (width / size[1], height / size[0])
     new_h, new_w = max(multiple, height // multiple * multiple), max(multiple, width // multiple * multiple)
     if (new_h, new_w) == (height, width):
         return image, (1.0, 1.0)
@@ -185,6 +190,10 @@ class Matcher(nn.Module):
         "border_rm": 0,
         "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
         "tile_tokens": 4096,      # speed knob of the backbone
+        # upscale (bilinear) images whose long side is shorter than this, None = never: a lite-layout
+        # network refines on a 1/4-resolution lattice, 4 px apart at the input size; run at twice its
+        # training size, the shipped base's matches land on a 2 px lattice of the original image
+        "min_long_side": None,
     }
 
     def __init__(self, conf):
@@ -207,7 +216,7 @@ class Matcher(nn.Module):
         # the network refines its image1, the contract's image0: swap on the way in and out
         images = [to_grayscale(data["image1"]), to_grayscale(data["image0"])]
         sizes = [tuple(image.shape[2:]) for image in images]
-        fitted = [fit_to_multiple(image) for image in images]
+        fitted = [fit_to_multiple(image, min_long_side=self.conf["min_long_side"]) for image in images]
         height = max(image.shape[2] for image, _ in fitted)
         width = max(image.shape[3] for image, _ in fitted)
         net_input = {}
