@@ -2,8 +2,9 @@
 # with the original correspondence losses (depth + pose), MatchFormer mini-LA at 320x240.
 #   scenes-hloc finetune --config configs/pretrain_scenes_base.yaml [--resume]
 # renders the four training rooms and the validation room if they are missing, then trains.
-# The shipped scenes_hloc/weights/scenes_base.pt is outputs/pretrain_scenes_base/model.pt in float16
-# (`scenes-hloc export outputs/pretrain_scenes_base/model.pt scenes_hloc/weights/scenes_base.pt`).
+# Stage 1 of 2: configs/pretrain_scenes_base_640.yaml continues from its outputs/pretrain_scenes_base/model.pt;
+# the shipped scenes_hloc/weights/scenes_base.pt is stage 2's model.pt in float16
+# (see that file).
 seed: 7
 output: outputs/pretrain_scenes_base
 model:
