@@ -186,7 +186,7 @@ def build_parser():
     demo.add_argument("--output", type=Path, help="output folder (default: a fresh temporary folder)")
     demo.add_argument("--ablation", choices=["no-argmax", "lambda0", "lambda1", "theta1"],
                       help="also fine-tune with this loss variant and add its row")
-    demo.add_argument("--steps", type=int, help="fine-tuning steps of every adapted row and the control (default 250)")
+    demo.add_argument("--steps", type=int, help="fine-tuning steps of every adapted row and the control (default 200)")
     demo.add_argument("--lr", type=float, help="their learning rate (default 3e-5)")
     demo.set_defaults(run=_demo)
 

@@ -45,12 +45,15 @@ conf = {
     "num_images": 200,  # new domain: 150 train + 50 test images
     "seed": 11,
     "test_pairs": 80,
-    "bootstrap_pairs": 400,  # train pairs whose F the base model estimates
-    "steps": 250,  # fine-tuning steps of every adapted row (and of the control)
+    "bootstrap_pairs": 200,  # train pairs whose F the base model estimates
+    "steps": 200,  # fine-tuning steps of every adapted row (and of the control)
     "batch_size": 2,
-    "lr": 3.0e-5,  # paper: 1e-4 (batch 12); at batch 2 that cost the base more than 250 steps won back (README)
+    "lr": 3.0e-5,  # paper: 1e-4 (batch 12); at batch 2 it cost the previous base more than fine-tuning won back (README)
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
     "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 1.0},
+    # the learned matchers run in fast mode (bf16) to fit 15 minutes: on the base row it changed AUC@10
+    # by less than the noise of 80 pairs (README); "fp32" for the exact math
+    "precision": "bf16",
 }
 
 ABLATIONS = {
@@ -77,8 +80,13 @@ def finetune_config(output, datasets, loss=None, steps=None, lr=None):
         "loss": {**conf["loss"], **(loss or {})},
         "optim": {"lr": lr or conf["lr"], "weight_decay": 0.01, "batch_size": conf["batch_size"],
                   "steps": steps or conf["steps"], "warmup_steps": 20, "grad_clip": 0.5, "precision": "bf16"},
-        "schedule": {"checkpoint_every": 125, "log_every": 10, "eval_every": 0},
+        "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0},
     }
+
+
+def learned_conf(weights):
+    """The shipped base's matcher conf with other weights, at the demo's precision."""
+    return get_conf("scenes_base", weights=str(weights), precision=conf["precision"])
 
 
 def pictures(output, drone, pair, weights):
@@ -87,7 +95,7 @@ def pictures(output, drone, pair, weights):
     info0, info1 = images[pair[0]], images[pair[1]]
     image0, image1 = (read_image(drone / "images" / name) for name in pair)
     for row, weight in weights.items():
-        matcher = load_model(get_conf("scenes_base", weights=str(weight))["model"])
+        matcher = load_model(learned_conf(weight)["model"])
         kpts0, kpts1, _ = match_image_pair(matcher, image0, image1, get_conf("scenes_base")["preprocessing"])
         E = torch.from_numpy(ground_truth(info0, info1)[2])
         errors = symmetric_epipolar_distance(torch.from_numpy(kpts0).double(), torch.from_numpy(kpts1).double(),
@@ -98,7 +106,7 @@ def pictures(output, drone, pair, weights):
 def reconstruct(output, drone, pairs, weights):
     """hloc-format dense matching of the test pairs, then pycolmap SfM of the test images (step 7)."""
     conf_dense = copy.deepcopy(match_dense.confs["scenes"])
-    conf_dense["model"]["weights"] = str(weights)
+    conf_dense["model"].update(weights=str(weights), precision=conf["precision"])
     sfm = output / "sfm"
     features, matches = match_dense.main(conf_dense, pairs, drone / "images", export_dir=sfm)
     names = sorted({name for pair in parse_pairs(pairs) for name in pair})
@@ -149,44 +157,51 @@ def main(output=None, ablation=None, steps=None, lr=None):
     test_pairs = output / "pairs-test.txt"
     write_pairs(test_pairs, parse_pairs(drone / "pairs-test.txt")[:conf["test_pairs"]])
     bootstrap_pairs = output / "pairs-bootstrap.txt"
-    write_pairs(bootstrap_pairs, parse_pairs(drone / "pairs-train.txt")[:conf["bootstrap_pairs"]])
+    train_pairs = parse_pairs(drone / "pairs-train.txt")  # in trajectory order: take them evenly spaced
+    write_pairs(bootstrap_pairs, train_pairs[::max(1, len(train_pairs) // conf["bootstrap_pairs"])][:conf["bootstrap_pairs"]])
 
-    def run_eval(name, conf_name, weights=None):
-        results = evaluate(drone / "images", drone / "sparse", test_pairs, conf=conf_name, weights=weights,
+    def lap(step):
+        logger.info("Demo: %s (%.1f min)", step, (time.perf_counter() - start) / 60)
+
+    def run_eval(name, weights=None):
+        results = evaluate(drone / "images", drone / "sparse", test_pairs,
+                           conf=learned_conf(weights) if weights is not None else "sift",
                            epi_threshold=EPI_THRESHOLD, output=output / "eval" / f"{name}.json")
+        lap(f"{name} evaluated")
         return {k: results[k] for k in SUMMARY_KEYS}
 
     results = {}
     # 2. baselines
-    results["sift"] = run_eval("sift", "sift")
-    results["base"] = run_eval("base", "scenes_base", base_weights)
+    results["sift"] = run_eval("sift")
+    results["base"] = run_eval("base", base_weights)
 
     # 3. pose-supervised SCENES
     pose_run = output / "runs" / "scenes_pose"
     pose_weights = trainer.main(finetune_config(pose_run, [{"collection": str(drone), "supervision": "pose"}],
                                                 steps=steps, lr=lr), resume=True)
-    results["scenes_pose"] = run_eval("scenes_pose", "scenes_base", pose_weights)
+    results["scenes_pose"] = run_eval("scenes_pose", pose_weights)
 
     # 4. bootstrapped SCENES: F from the base model's matches on the train pairs
-    supervision = bootstrap.main(conf["bootstrap"], get_conf("scenes_base", weights=str(base_weights)),
+    supervision = bootstrap.main(conf["bootstrap"], learned_conf(base_weights),
                                  drone / "images", bootstrap_pairs, output / "bootstrap.h5")
+    lap("bootstrap supervision")
     boot_run = output / "runs" / "scenes_bootstrap"
     boot_data = {"collection": str(drone), "supervision": "bootstrap", "pairs": str(bootstrap_pairs.resolve()),
                  "bootstrap": str(supervision.resolve())}
     boot_weights = trainer.main(finetune_config(boot_run, [boot_data], steps=steps, lr=lr), resume=True)
-    results["scenes_bootstrap"] = run_eval("scenes_bootstrap", "scenes_base", boot_weights)
+    results["scenes_bootstrap"] = run_eval("scenes_bootstrap", boot_weights)
 
     # 4b. control: as many steps of source-domain training with the original losses
     control_run = output / "runs" / "source_control"
     control_weights = trainer.main(finetune_config(control_run, [{"collection": str(indoor), "supervision": "depth"}],
                                                    loss={}, steps=steps, lr=lr), resume=True)
-    results["source_control"] = run_eval("source_control", "scenes_base", control_weights)
+    results["source_control"] = run_eval("source_control", control_weights)
 
     if ablation is not None:
         ablation_run = output / "runs" / f"scenes_pose_{ablation}"
         ablation_weights = trainer.main(finetune_config(ablation_run, [{"collection": str(drone), "supervision": "pose"}],
                                                         loss=ABLATIONS[ablation], steps=steps, lr=lr), resume=True)
-        results[f"scenes_pose_{ablation}"] = run_eval(f"scenes_pose_{ablation}", "scenes_base", ablation_weights)
+        results[f"scenes_pose_{ablation}"] = run_eval(f"scenes_pose_{ablation}", ablation_weights)
 
     # 5. tables
     ordered = {row: results[row] for row in (*ROWS, *(r for r in results if r not in ROWS))}
