@@ -51,8 +51,9 @@ conf = {
     "lr": 3.0e-5,  # paper: 1e-4 (batch 12); at batch 2 it cost the previous base more than fine-tuning won back (README)
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
     "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 1.0},
-    # the learned matchers run in fast mode (bf16) to fit 15 minutes: on the base row it changed AUC@10
-    # by less than the noise of 80 pairs (README); "fp32" for the exact math
+    # the learned matchers run in fast mode (bf16) to fit 15 minutes: against fp32 it moved single rows'
+    # AUC@10 by up to 5 points, the noise of 80 pairs, and every gain over the base held (README); "fp32"
+    # for the exact math
     "precision": "bf16",
 }
 
