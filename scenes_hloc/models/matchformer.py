@@ -150,13 +150,12 @@ def fit_to_multiple(image, multiple=8, min_long_side=None):
     """
     height, width = image.shape[2:]
     factor = max(1.0, (min_long_side or 0) / max(height, width))
-    if factor > 1:
-        size = (round(height * factor) // multiple * multiple, round(width * factor) // multiple * multiple)
-        return F.interpolate(image, size=size, mode="bilinear", align_corners=False), (width / size[1], height / size[0])
-    new_h, new_w = max(multiple, height // multiple * multiple), max(multiple, width // multiple * multiple)
+    new_h = max(multiple, round(height * factor) // multiple * multiple)
+    new_w = max(multiple, round(width * factor) // multiple * multiple)
     if (new_h, new_w) == (height, width):
         return image, (1.0, 1.0)
-    return F.interpolate(image, size=(new_h, new_w), mode="area"), (width / new_w, height / new_h)
+    resized = F.interpolate(image, size=(new_h, new_w), mode="bilinear" if factor > 1 else "area")
+    return resized, (width / new_w, height / new_h)
 
 
 def pad_to(image, height, width):

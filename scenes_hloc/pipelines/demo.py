@@ -96,8 +96,9 @@ def pictures(output, drone, pair, weights):
     info0, info1 = images[pair[0]], images[pair[1]]
     image0, image1 = (read_image(drone / "images" / name) for name in pair)
     for row, weight in weights.items():
-        matcher = load_model(learned_conf(weight)["model"])
-        kpts0, kpts1, _ = match_image_pair(matcher, image0, image1, get_conf("scenes_base")["preprocessing"])
+        matcher_conf = learned_conf(weight)
+        kpts0, kpts1, _ = match_image_pair(load_model(matcher_conf["model"]), image0, image1,
+                                           matcher_conf["preprocessing"])
         E = torch.from_numpy(ground_truth(info0, info1)[2])
         errors = symmetric_epipolar_distance(torch.from_numpy(kpts0).double(), torch.from_numpy(kpts1).double(),
                                              torch.from_numpy(info0["K"]), torch.from_numpy(info1["K"]), E).numpy()
