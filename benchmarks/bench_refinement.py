@@ -3,8 +3,9 @@
     python benchmarks/bench_refinement.py --collection outputs/pretrain_scenes_base/data/indoor-val [--pairs 40]
 
 For each pair, keypoints1 of every match are warped into image0 with depth and pose (unoccluded
-ones only) and compared with keypoints0. Rows: the shipped base run at its render size and at its
-conf's long side of 640 (min_long_side), and SIFT. Prints a table of pixel-error percentiles.
+ones only) and compared with keypoints0. Rows: the shipped base run at its render size, at twice and
+at three times it (its conf's long side, min_long_side 960), and SIFT. Prints a table of pixel-error
+percentiles.
 """
 import argparse
 from pathlib import Path
@@ -42,7 +43,8 @@ def main():
     pairs = parse_pairs(args.collection / "pairs-test.txt")[:args.pairs]
     images = posed_images(read_model(args.collection / "sparse"))
     rows = {"scenes_base at render size": get_conf("scenes_base", min_long_side=0),
-            "scenes_base (min_long_side 640)": get_conf("scenes_base"),
+            "scenes_base at twice it": get_conf("scenes_base", min_long_side=640),
+            "scenes_base (its conf, long side 960)": get_conf("scenes_base"),
             "sift": get_conf("sift")}
     print(f"| matcher ({len(pairs)} pairs) | matches | median px | 90 % px | < 0.5 px | < 1 px |")
     print("|---|---|---|---|---|---|")

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from scenes import small_config
+from scenes_hloc import models
 from scenes_hloc.data import synthetic
 
 
@@ -10,6 +11,13 @@ from scenes_hloc.data import synthetic
 def indoor_320(tmp_path_factory):
     """synth_indoor at 320x240, 24 images (12 train, 12 test)."""
     return synthetic.main(small_config("synth_indoor", scale=2, num_images=24), tmp_path_factory.mktemp("indoor_320"))
+
+
+@pytest.fixture
+def fast_base(monkeypatch):
+    """The shipped base at the 320x240 renders' size instead of its conf's 960 long side (a ninth of the
+    pixels) for tests of the plumbing around its matches, not of their accuracy."""
+    monkeypatch.setitem(models.confs["scenes_base"]["model"], "min_long_side", 320)
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -74,7 +74,7 @@ def test_finetune_config_points_at_the_dataset(tmp_path, megadepth):
 
 
 @pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base model")
-def test_bootstrap_finetuning_on_the_db_images_runs_end_to_end(tmp_path, indoor_320):
+def test_bootstrap_finetuning_on_the_db_images_runs_end_to_end(tmp_path, indoor_320, fast_base):
     make_aachen_layout(indoor_320, tmp_path / "aachen")
     images = tmp_path / "aachen" / "images_upright"
     descriptors = extract_global.main(extract_global.confs["gradient_gem"], images, tmp_path / "outputs", num_workers=0)

@@ -3,7 +3,6 @@ import json
 
 import pytest
 
-from scenes_hloc import models
 from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.pipelines import demo
 
@@ -13,11 +12,10 @@ pytestmark = pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists
 
 def test_demo_runs_every_step_and_writes_its_outputs(tmp_path, monkeypatch):
     small = {**demo.conf, "image_size": [160, 128], "focal": 125.0, "num_images": 24, "test_pairs": 6,
-             "steps": 2, "bootstrap": {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}}
+             "steps": 2, "bootstrap": {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0},
+             # twice the render size, as in the full demo
+             "matcher": {**demo.conf["matcher"], "min_long_side": 320}}
     monkeypatch.setattr(demo, "conf", small)
-    # the base runs at twice the render size, as in the full demo (its conf: 640 for 320x240 renders)
-    monkeypatch.setitem(models.confs["scenes_base"]["model"], "min_long_side", 320)
-    monkeypatch.setitem(models.confs["scenes"]["model"], "min_long_side", 320)
     results = demo.main(tmp_path, ablation="no-argmax")
     assert list(results)[:5] == list(demo.ROWS) and "scenes_pose_no-argmax" in results
     saved = json.loads((tmp_path / "results.json").read_text())

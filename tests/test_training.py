@@ -129,7 +129,7 @@ def test_shipped_training_configs_load():
 
 
 @pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base model")
-def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_model(indoor_320, tmp_path):
+def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_model(indoor_320, tmp_path, fast_base):
     from scenes_hloc.training import bootstrap
     base = str(PACKAGED_WEIGHTS / "scenes_base.pt")
     rules = {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}

@@ -31,11 +31,14 @@ PACKAGED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 
 confs = {
     # the package's own models (MatchFormer mini-LA, trained here, shipped in scenes_hloc/weights/):
-    # the base pre-trained on synth_indoor, and the base after SCENES fine-tuning on synth_drone
+    # the base pre-trained on synth_indoor, and the base after SCENES fine-tuning on synth_drone. Each runs
+    # at the long side it matched best at (README): the base at 960 (validation pairs of synth_indoor, AUC@10
+    # 61.0 / 66.1 / 69.0 at 640 / 960 / 1280, for 0.7 / 2.0 / 5.4 s a pair); the fine-tuned model at 640,
+    # where the demo measured its gains
     "scenes_base": {
         "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt"),
-                  "min_long_side": 640},
-        "preprocessing": {"grayscale": True, "resize_max": 640},
+                  "min_long_side": 960},
+        "preprocessing": {"grayscale": True, "resize_max": 960},
     },
     "scenes": {
         "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes.pt"),

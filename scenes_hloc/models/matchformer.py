@@ -190,8 +190,8 @@ class Matcher(nn.Module):
         "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
         "tile_tokens": 4096,      # speed knob of the backbone
         # upscale (bilinear) images whose long side is shorter than this, None = never: a lite-layout
-        # network refines on a 1/4-resolution lattice, 4 px apart at the input size; run at twice its
-        # training size, the shipped base's matches land on a 2 px lattice of the original image
+        # network refines on a 1/4-resolution lattice, 4 px apart at the input size; run at three times
+        # its render size, the shipped base's matches land on a 4/3 px lattice of the original image
         "min_long_side": None,
     }
 

@@ -51,10 +51,10 @@ conf = {
     "lr": 3.0e-5,  # paper: 1e-4 (batch 12); at batch 2 it cost the previous base more than fine-tuning won back (README)
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
     "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 1.0},
-    # the learned matchers run in fast mode (bf16) to fit 15 minutes: against fp32 it moved single rows'
-    # AUC@10 by up to 5 points, the noise of 80 pairs, and every gain over the base held (README); "fp32"
-    # for the exact math
-    "precision": "bf16",
+    # the learned matchers run in fast mode to fit 15 minutes: bf16 (against fp32 it moved single rows'
+    # AUC@10 by up to 5 points, the noise of 80 pairs, and every gain over the base held) at a long side of
+    # 640, the fine-tuned conf's (the base's own 960 would triple the matching time); README
+    "matcher": {"precision": "bf16", "min_long_side": 640},
 }
 
 ABLATIONS = {
@@ -86,8 +86,8 @@ def finetune_config(output, datasets, loss=None, steps=None, lr=None):
 
 
 def learned_conf(weights):
-    """The shipped base's matcher conf with other weights, at the demo's precision."""
-    return get_conf("scenes_base", weights=str(weights), precision=conf["precision"])
+    """The shipped base's matcher conf with other weights, in the demo's fast mode."""
+    return get_conf("scenes_base", weights=str(weights), **conf["matcher"])
 
 
 def pictures(output, drone, pair, weights):
@@ -108,7 +108,7 @@ def pictures(output, drone, pair, weights):
 def reconstruct(output, drone, pairs, weights):
     """hloc-format dense matching of the test pairs, then pycolmap SfM of the test images (step 7)."""
     conf_dense = copy.deepcopy(match_dense.confs["scenes"])
-    conf_dense["model"].update(weights=str(weights), precision=conf["precision"])
+    conf_dense["model"].update(weights=str(weights), **conf["matcher"])
     sfm = output / "sfm"
     features, matches = match_dense.main(conf_dense, pairs, drone / "images", export_dir=sfm)
     names = sorted({name for pair in parse_pairs(pairs) for name in pair})
