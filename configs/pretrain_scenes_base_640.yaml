@@ -1,6 +1,6 @@
 # Second pre-training stage of `scenes_base`: the stage-1 network (configs/pretrain_scenes_base.yaml,
-# trained at 320x240) trained on the same rooms upsampled to 640x480, the size it runs at (model conf
-# min_long_side 640): its 1/4-resolution fine lattice is then 2 px of the rendered images instead of 4.
+# trained at 320x240) trained on the same rooms upsampled to 640x480, nearer the size it runs at (conf
+# scenes_base: long side 960): its 1/4-resolution fine lattice is then 2 px of the rendered images instead of 4.
 #   scenes-hloc finetune --config configs/pretrain_scenes_base.yaml
 #   scenes-hloc finetune --config configs/pretrain_scenes_base_640.yaml [--resume]
 #   scenes-hloc export outputs/pretrain_scenes_base_640/model.pt scenes_hloc/weights/scenes_base.pt
