@@ -189,7 +189,7 @@ class Matcher(nn.Module):
         "border_rm": 0,
         "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
         "tile_tokens": 4096,      # speed knob of the backbone
-        # upscale (bilinear) images whose long side is shorter than this, None = never: a lite-layout
+        # upscale (bilinear) images whose long side is shorter than this, None or 0 = never: a lite-layout
         # network refines on a 1/4-resolution lattice, 4 px apart at the input size; run at three times
         # its render size, the shipped base's matches land on a 4/3 px lattice of the original image
         "min_long_side": None,
