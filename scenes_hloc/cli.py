@@ -56,7 +56,10 @@ def _match(args):
 
 def _demo(args):
     from .pipelines import demo
-    demo.main(args.output, ablation=args.ablation, steps=args.steps, lr=args.lr)
+    rows = demo.ROWS + (("scenes_pose_eval_size",) if args.eval_size_row else ()) \
+        + tuple(f"scenes_pose_{name}" for name in args.ablation or ())
+    overrides = {k: getattr(args, k) for k in ("steps", "lr", "seed", "split") if getattr(args, k) is not None}
+    demo.main(args.output, rows=rows, overrides=overrides)
 
 
 def _prepare_euroc(args):
@@ -178,16 +181,23 @@ def build_parser():
     export.add_argument("--float32", action="store_true", help="keep float32 storage (default: float16)")
     export.set_defaults(run=_export)
 
+    from .pipelines.demo import ABLATIONS
     demo = commands.add_parser(
         "demo", help="SCENES end to end on synthetic domains with the shipped base model (no downloads)",
         description="Render a new domain, evaluate SIFT and the shipped base model, fine-tune with pose "
-                    "supervision and with bootstrapping, run a same-budget source-domain control, and print "
-                    "the paper-style table; pictures and JSON go to the output folder.")
+                    "supervision and with bootstrapping, run the same-budget controls (BatchNorm statistics only; "
+                    "source-domain training), and print the paper-style table with each gain and what it is "
+                    "measured against; pictures and JSON go to the output folder.")
     demo.add_argument("--output", type=Path, help="output folder (default: a fresh temporary folder)")
-    demo.add_argument("--ablation", choices=["no-argmax", "lambda0", "lambda1", "theta1"],
-                      help="also fine-tune with this loss variant and add its row")
-    demo.add_argument("--steps", type=int, help="fine-tuning steps of every adapted row and the control (default 200)")
+    demo.add_argument("--ablation", choices=list(ABLATIONS), action="append",
+                      help="also fine-tune with this variant of pose-supervised SCENES and add its row (repeatable)")
+    demo.add_argument("--eval-size-row", action="store_true",
+                      help="also fine-tune with pose supervision at the matching size (640x480) and add its row")
+    demo.add_argument("--steps", type=int, help="fine-tuning steps of every adapted row and control (default 200)")
     demo.add_argument("--lr", type=float, help="their learning rate (default 3e-5)")
+    demo.add_argument("--seed", type=int, help="seed of the renders and the training (default 11)")
+    demo.add_argument("--split", choices=["test", "val"],
+                      help="score on the test pairs (default) or on the validation trajectory (to choose settings)")
     demo.set_defaults(run=_demo)
 
     from .data import euroc, san_francisco

@@ -75,3 +75,25 @@ def load(config, defaults, open_keys=()):
     if isinstance(config, dict):
         return merge(defaults, config, "config dict", open_keys)
     return merge(defaults, resolve_bases(config), str(config), open_keys)
+
+
+def differences(previous, current, prefix=""):
+    """{dotted key: (previous value, current value)} of every leaf where two configs differ."""
+    changed = {}
+    for key in sorted(set(previous) | set(current), key=str):
+        old, new = previous.get(key, "<absent>"), current.get(key, "<absent>")
+        if isinstance(old, dict) and isinstance(new, dict):
+            changed.update(differences(old, new, f"{prefix}{key}."))
+        elif old != new:
+            changed[f"{prefix}{key}"] = (old, new)
+    return changed
+
+
+def check_unchanged(previous, current, source, ignore=()):
+    """Refuse to mix a changed configuration into an existing output: a ConfigError naming ``source``
+    and each changed key (dotted keys listed in ``ignore`` may differ)."""
+    changed = {k: v for k, v in differences(previous, current).items() if k not in ignore}
+    if changed:
+        listed = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changed.items())
+        raise ConfigError(f"{source} was made with another configuration ({listed}). Give a new output folder, "
+                          "or delete this one to start afresh.")

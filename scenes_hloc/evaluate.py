@@ -4,7 +4,9 @@ Per pair: essential-matrix RANSAC on the matches (0.5 px), pose error = max(rota
 translation-direction angle), matching precision = share of matches whose squared symmetric
 epipolar distance in normalised coordinates is below ``epi_threshold`` (5e-4 indoor, 1e-4
 outdoor). A pair with too few matches or a failed estimate has an infinite pose error: it is
-counted in every statistic, never dropped. Precision is averaged over the pairs that have matches.
+counted in every statistic, never dropped. Precision is averaged over all pairs, a pair without matches
+counting as 0 (the official protocol: LoFTR's ``epidist_prec``, the SCENES test script);
+``precision_matched`` averages over the pairs that have matches only.
 """
 import json
 import math
@@ -26,7 +28,7 @@ from .models import get_conf, load_model
 
 THRESHOLDS = (5, 10, 20)
 SUMMARY_KEYS = ("n_pairs", "auc@5", "auc@10", "auc@20", "precision", "rot<5", "rot<10", "rot<20",
-                "trans<5", "trans<10", "trans<20", "median_rot", "median_trans")
+                "trans<5", "trans<10", "trans<20", "median_rot", "median_trans", "precision_matched")
 
 
 def ground_truth(info0, info1):
@@ -64,14 +66,15 @@ def summarize(rows):
     err_R = np.array([r["err_R"] for r in rows], dtype=np.float64)
     err_t = np.array([r["err_t"] for r in rows], dtype=np.float64)
     aucs = pose_auc(np.maximum(err_R, err_t), THRESHOLDS)
-    precisions = [r["precision"] for r in rows if r["precision"] is not None]
+    matched = [r["precision"] for r in rows if r["precision"] is not None]
     summary = {"n_pairs": len(rows)}
     summary.update({f"auc@{t}": 100 * aucs[t] for t in THRESHOLDS})
-    summary["precision"] = 100 * float(np.mean(precisions)) if precisions else 0.0
+    summary["precision"] = 100 * float(np.mean([r["precision"] or 0.0 for r in rows])) if rows else 0.0
     summary.update({f"rot<{t}": 100 * float(np.mean(err_R < t)) if rows else 0.0 for t in THRESHOLDS})
     summary.update({f"trans<{t}": 100 * float(np.mean(err_t < t)) if rows else 0.0 for t in THRESHOLDS})
     summary["median_rot"] = float(np.median(err_R)) if rows else math.inf
     summary["median_trans"] = float(np.median(err_t)) if rows else math.inf
+    summary["precision_matched"] = 100 * float(np.mean(matched)) if matched else 0.0
     return summary
 
 

@@ -3,27 +3,54 @@ import json
 
 import pytest
 
+from scenes_hloc.config import ConfigError
 from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.pipelines import demo
 
 pytestmark = pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(),
                                 reason="the shipped base model scenes_hloc/weights/scenes_base.pt is not built yet")
 
+SMALL = {"image_size": [160, 128], "focal": 125.0, "num_images": 30, "test_pairs": 6, "steps": 2,
+         "bootstrap": {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0},
+         # twice the render size, as in the full demo
+         "matcher": {**demo.conf["matcher"], "min_long_side": 320}}
 
-def test_demo_runs_every_step_and_writes_its_outputs(tmp_path, monkeypatch):
-    small = {**demo.conf, "image_size": [160, 128], "focal": 125.0, "num_images": 24, "test_pairs": 6,
-             "steps": 2, "bootstrap": {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0},
-             # twice the render size, as in the full demo
-             "matcher": {**demo.conf["matcher"], "min_long_side": 320}}
-    monkeypatch.setattr(demo, "conf", small)
-    results = demo.main(tmp_path, ablation="no-argmax")
-    assert list(results)[:5] == list(demo.ROWS) and "scenes_pose_no-argmax" in results
+
+def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
+    rows = demo.ROWS + ("scenes_pose_no-argmax",)
+    results = demo.main(tmp_path, rows=rows, overrides=SMALL)
+    assert list(results["rows"]) == list(rows)
     saved = json.loads((tmp_path / "results.json").read_text())
-    for row in demo.ROWS:
-        assert saved[row]["n_pairs"] == 6 and 0 <= saved[row]["auc@20"] <= 100
+    for row in rows:
+        assert saved["rows"][row]["n_pairs"] == 6 and 0 <= saved["rows"][row]["auc@20"] <= 100
+    # every fine-tuned row is measured against the base and the BatchNorm-only control
+    gains = saved["gains"]
+    assert set(gains) == {"bn_adapt", "scenes_pose", "scenes_bootstrap", "scenes_pose_no-argmax"}
+    assert set(gains["scenes_pose"]) == {"base", "bn_adapt"} and set(gains["bn_adapt"]) == {"base"}
+    pose, base = saved["rows"]["scenes_pose"], saved["rows"]["base"]
+    assert gains["scenes_pose"]["base"]["auc@10"] == pytest.approx(pose["auc@10"] - base["auc@10"])
     markdown = (tmp_path / "results.md").read_text()
-    assert "| scenes_pose |" in markdown and "| +x |" in markdown
+    assert "| scenes_pose |" in markdown and "| scenes_bootstrap | bn_adapt |" in markdown
     for row in ("base", "scenes_pose", "scenes_bootstrap"):
         assert (tmp_path / f"matches_{row}.png").stat().st_size > 1000
-    sfm = json.loads((tmp_path / "sfm.json").read_text())
-    assert sfm["images"] > 0
+    assert json.loads((tmp_path / "sfm.json").read_text())["images"] > 0
+    assert (tmp_path / "data" / "drone" / "pairs-val.txt").read_text().strip()
+
+    # the same folder with another setting is refused before any work, naming what changed
+    with pytest.raises(ConfigError, match=r"demo-config\.json.*lr: 3e-05 -> 0\.0001"):
+        demo.main(tmp_path, rows=("base",), overrides={**SMALL, "lr": 1e-4})
+    with pytest.raises(ValueError, match="Unknown demo rows"):
+        demo.main(tmp_path, rows=("base", "nope"), overrides=SMALL)
+
+
+def test_over_seeds_gives_mean_and_sample_spread_of_rows_and_gains():
+    runs = [{"conf": {"seed": seed}, "rows": {"base": dict.fromkeys(demo.GAIN_KEYS, 10.0),
+                                              "scenes_pose": dict.fromkeys(demo.GAIN_KEYS, value)}}
+            for seed, value in ((11, 12.0), (12, 16.0))]
+    for run in runs:
+        run["gains"] = demo.gains(run["rows"])
+    summary = demo.over_seeds(runs)
+    assert summary["seeds"] == [11, 12]
+    assert summary["rows"]["scenes_pose"]["auc@10"] == pytest.approx([14.0, 2 ** 0.5 * 2])
+    assert summary["gains"]["scenes_pose"]["base"]["auc@10"] == pytest.approx([4.0, 2 ** 0.5 * 2])
+    assert "| scenes_pose | base | +4.0 ± 2.8 |" in demo.seeds_table(summary)

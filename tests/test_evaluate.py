@@ -61,7 +61,9 @@ def test_empty_matches_count_as_failures(tmp_path):
     assert results["n_pairs"] == 4
     assert results["auc@20"] == pytest.approx(75.0, abs=0.5)
     assert results["rot<20"] == 75.0
-    assert results["precision"] == 100.0
+    # the official protocol: a pair without matches has precision 0; the other figure is kept apart
+    assert results["precision"] == pytest.approx(75.0)
+    assert results["precision_matched"] == 100.0
 
 
 def test_bad_inputs_fail_before_any_work(tmp_path):

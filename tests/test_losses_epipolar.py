@@ -86,6 +86,19 @@ def test_coarse_losses_prefer_the_target_and_validate_names():
     assert coarse_epipolar_loss(conf.requires_grad_(), target, no_rows).item() == 0
 
 
+@pytest.mark.parametrize("kind", ["bce", "focal"])
+def test_coarse_loss_counts_only_the_supervised_rows(kind):
+    """A mixed batch: sample 1 is depth-supervised, so its rows are off even where it has targets."""
+    F = torch.stack([_fundamental(4), _fundamental(5)])
+    on_line = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    conf = torch.rand(2, H_C * W_C, H_C * W_C, generator=torch.Generator().manual_seed(0)) * 0.5
+    target, rows = epipolar_pseudo_ground_truth(conf, on_line)
+    rows[1] = False
+    alone = coarse_epipolar_loss(conf[:1], target[:1], rows[:1], {"coarse_loss": kind})
+    mixed = coarse_epipolar_loss(conf, target, rows, {"coarse_loss": kind})
+    assert target[1].any() and mixed.item() == pytest.approx(alone.item(), rel=1e-6)
+
+
 def test_fine_loss_gradient_moves_matches_toward_the_line_and_the_truth():
     F = _fundamental(3)
     rng = np.random.default_rng(0)

@@ -1,13 +1,15 @@
 """evaluate, bootstrap and the pair dataset on a rendered collection."""
 import json
+import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from scenes_hloc.cli import main as cli
 from scenes_hloc.data.depth import depth_path, grid_correspondences, ground_truth_matches, read_depth
-from scenes_hloc.data.pairs_dataset import PairDataset
+from scenes_hloc.data.pairs_dataset import PairDataset, perturb_pose
 from scenes_hloc.geometry import epipolar_line_distance
 from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.h5 import write_raw_matches
@@ -85,6 +87,18 @@ def test_pair_dataset_supervision_is_consistent_after_resizing(indoor_320, tmp_p
     with pytest.raises(KeyError, match="absent from the COLMAP model"):
         PairDataset(indoor_320 / "images", [("000000.png", "nope.png")], "pose", model=indoor_320 / "sparse",
                     image_size=[256, 160])
+
+
+def test_pose_noise_turns_rotation_and_translation_direction_by_the_given_angle():
+    rng = np.random.default_rng(0)
+    R = cv2.Rodrigues(np.array([0.1, -0.2, 0.3]))[0]
+    t = np.array([0.4, -0.1, 2.0])
+    for degrees in (1.0, 2.0):
+        R_noisy, t_noisy = perturb_pose(R, t, degrees, rng)
+        rotation = math.degrees(math.acos(np.clip((np.trace(R_noisy @ R.T) - 1) / 2, -1, 1)))
+        direction = math.degrees(math.acos(np.clip(t @ t_noisy / np.linalg.norm(t) ** 2, -1, 1)))
+        assert rotation == pytest.approx(degrees, abs=1e-6) and direction == pytest.approx(degrees, abs=1e-6)
+        assert np.linalg.norm(t_noisy) == pytest.approx(np.linalg.norm(t))
 
 
 def test_bootstrap_dataset_uses_accepted_pairs_in_either_orientation(indoor_320, tmp_path):

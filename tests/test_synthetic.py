@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from scenes import CONFIGS, small_config
+from scenes_hloc.config import ConfigError
 from scenes_hloc.data import synthetic
 from scenes_hloc.data.depth import relative_transform
 from scenes_hloc.geometry import warp_points_with_depth
@@ -153,6 +154,20 @@ def test_pairs_lie_in_the_overlap_range_and_splits_are_disjoint(indoor):
     assert not members["train"] & members["test"]
     # Each split is one contiguous trajectory: train takes the first half of the images.
     assert max(members["train"]) < min(members["test"])
+
+
+def test_validation_trajectory_is_a_third_disjoint_split(tmp_path):
+    conf = small_config("synth_indoor", num_images=24, **CLEAN_SENSOR)
+    conf.update(test_fraction=0.25, val_fraction=0.25)
+    root = synthetic.main(conf, tmp_path / "val")
+    members = {split: {n for pair in parse_pairs(root / f"pairs-{split}.txt") for n in pair}
+               for split in ("train", "test", "val")}
+    assert all(members.values())
+    # train, test and validation follow one another: 12, 6 and 6 images of three trajectories
+    assert max(members["train"]) < min(members["test"]) <= max(members["test"]) < min(members["val"])
+    assert max(members["val"]) <= "000023.png" and min(members["val"]) >= "000018.png"
+    with pytest.raises(ConfigError, match="val_fraction"):
+        synthetic.load_config({**conf, "val_fraction": 0.8})
 
 
 def image_statistics(root):

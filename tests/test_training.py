@@ -73,6 +73,82 @@ def test_resume_continues_exactly_where_the_run_stopped(indoor_320, tmp_path):
     assert [r["step"] for r in _log(interrupted) if r["kind"] == "train"] == [1, 2, 3, 4]
 
 
+def test_resume_refuses_a_changed_configuration(indoor_320, tmp_path):
+    output = tmp_path / "run"
+    trainer.main(_config(indoor_320, output, steps=2))
+    with pytest.raises(ConfigError, match=r"config\.json \(the run being resumed\).*optim\.lr: 0\.0001 -> 0\.001"):
+        trainer.main(_config(indoor_320, output, steps=4, optim={"lr": 1e-3}), resume=True)
+    cosine = tmp_path / "cosine"
+    trainer.main(_config(indoor_320, cosine, steps=2, optim={"decay": "cosine"}))
+    with pytest.raises(ConfigError, match=r"optim\.steps: 2 -> 4"):  # the decay depends on the step count
+        trainer.main(_config(indoor_320, cosine, steps=4, optim={"decay": "cosine"}), resume=True)
+
+
+def test_evaluation_runs_at_its_own_interval(indoor_320, tmp_path):
+    output = tmp_path / "run"
+    trainer.main(_config(indoor_320, output, steps=4, data={"eval": {"collection": str(indoor_320), "max_pairs": 2}},
+                         schedule={"eval_every": 3, "checkpoint_every": 2}))
+    assert [r["step"] for r in _log(output) if r["kind"] == "eval"] == [3, 4]
+
+
+def test_batchnorm_only_control_moves_statistics_not_weights(indoor_320, tmp_path):
+    output = tmp_path / "bn"
+    final = trainer.main(_config(indoor_320, output, steps=2, optim={"update": "batchnorm"}))
+    torch.manual_seed(0)  # the trainer's seed: the same random init
+    base = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))[0]
+    adapted, _ = read_checkpoint(final)
+    reference = base.state_dict()
+    statistics = [k for k in reference if k.endswith(("running_mean", "running_var"))]
+    assert statistics and any(not torch.equal(adapted[k], reference[k]) for k in statistics)
+    parameters = {name for name, _ in base.named_parameters()}
+    assert all(torch.equal(adapted[k], reference[k]) for k in parameters)
+    train = [r for r in _log(output) if r["kind"] == "train"]
+    assert len(train) == 2 and all("loss" not in r and "matches" in r for r in train)
+
+
+def test_depth_batch_without_ground_truth_cells_trains(indoor_320):
+    """Depth samples with no valid correspondence (empty depth here) leave the ground-truth pads empty."""
+    torch.manual_seed(0)
+    network, _, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
+    network.train()
+    dataset = PairDataset(indoor_320 / "images", parse_pairs(indoor_320 / "pairs-train.txt")[:2], "depth",
+                          model=indoor_320 / "sparse", depth_root=indoor_320, image_size=[160, 128])
+    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
+    for key in ("F", "K0", "K1", "T_0to1"):
+        batch[key] = batch[key].float()
+    batch["depth0"].zero_()
+    batch["depth1"].zero_()
+    loss, terms = trainer.training_loss(network, batch, trainer.defaults["loss"], torch.autocast("cpu", enabled=False))
+    assert torch.isfinite(loss) and terms["coarse_gt"] == 0
+    loss.backward()
+
+
+def _torchrun(config_path, *args):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29571",
+                    "-m", "scenes_hloc.cli", "finetune", "--config", str(config_path), *args],
+                   check=True, env=env, timeout=300)
+
+
+def test_torchrun_resume_is_exact_on_every_rank(indoor_320, tmp_path):
+    """Two ranks whose draws differ (depth pairs pad with random ground truth): killed after step 2 and
+    resumed, they end where an unbroken run ends only if each rank gets its own generator state back."""
+    def config(output, steps):
+        path = tmp_path / f"{output}-{steps}.json"
+        path.write_text(json.dumps(_config(indoor_320, tmp_path / output, steps=steps, optim={"batch_size": 1})))
+        return path
+    _torchrun(config("straight", 4))
+    _torchrun(config("interrupted", 2))
+    _torchrun(config("interrupted", 4), "--resume")
+    straight, _ = read_checkpoint(tmp_path / "straight" / "model.pt")
+    resumed, header = read_checkpoint(tmp_path / "interrupted" / "model.pt")
+    assert header["meta"]["step"] == 4
+    for key, value in straight.items():
+        assert torch.equal(value, resumed[key]), key
+    _, last = read_checkpoint(tmp_path / "interrupted" / "last.pt")
+    assert len(last["rng"]) == 2 and not torch.equal(last["rng"][0]["cpu"], last["rng"][1]["cpu"])
+
+
 def test_torchrun_trains_two_cpu_ranks_in_sync(indoor_320, tmp_path):
     output = tmp_path / "ddp"
     config = tmp_path / "ddp.json"
@@ -143,9 +219,14 @@ def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_mode
     trainer.main(conf)
     refreshed = output / "bootstrap-0-step000002.h5"
     assert refreshed.exists()
-    _, header = read_checkpoint(output / "last.pt")
-    assert header["meta"]["bootstrap_files"] == {"0": str(refreshed)}
     assert len(bootstrap.read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
+    # one checkpoint per step, the boundary's included (it used to be written again after the refresh)
+    assert [r["step"] for r in _log(output) if r["kind"] == "checkpoint"] == [2, 4]
+    # the round's file follows from the step: a run resumed after the boundary trains on it, unchanged
+    written = refreshed.stat().st_mtime_ns
+    conf["optim"]["steps"] = 6
+    trainer.main(conf, resume=True)
+    assert refreshed.stat().st_mtime_ns == written and (output / "bootstrap-0-step000004.h5").exists()
 
 
 def test_aspanformer_fine_tunes_with_its_flow_loss(indoor_320, tmp_path):

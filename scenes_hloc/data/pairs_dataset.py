@@ -48,11 +48,19 @@ def intrinsics_to_input(K, scale):
     return np.linalg.inv(resize_transform(scale)) @ K
 
 
-def perturb_rotation(R, degrees, rng):
-    """R composed with a rotation of exactly ``degrees`` about a random axis (pose-noise ablation)."""
+def perturb_pose(R, t, degrees, rng):
+    """(R, t) with noise of exactly ``degrees`` in both (the paper's pose-noise ablation): R composed with a
+    rotation about a random axis, and the direction of t turned about a random axis perpendicular to it
+    (its length kept: the epipolar geometry sees only the direction)."""
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    return cv2.Rodrigues(axis * math.radians(degrees))[0] @ R
+    R_noisy = cv2.Rodrigues(axis * math.radians(degrees))[0] @ R
+    norm = np.linalg.norm(t)
+    if norm == 0:
+        return R_noisy, t
+    perpendicular = np.cross(t / norm, rng.normal(size=3))
+    perpendicular /= np.linalg.norm(perpendicular)
+    return R_noisy, cv2.Rodrigues(perpendicular * math.radians(degrees))[0] @ t
 
 
 class PairDataset(torch.utils.data.Dataset):
@@ -138,11 +146,11 @@ class PairDataset(torch.utils.data.Dataset):
             info0, info1 = self.images[name0], self.images[name1]
             K0, K1 = intrinsics_to_input(info0["K"], scale0), intrinsics_to_input(info1["K"], scale1)
             T = relative_transform(info0, info1)
-            R_supervision = T[:3, :3]
+            R_supervision, t_supervision = T[:3, :3], T[:3, 3]
             if self.pose_noise_deg:
                 rng = np.random.default_rng((self.seed, index))
-                R_supervision = perturb_rotation(R_supervision, self.pose_noise_deg, rng)
-            F = fundamental_from_pose(*(torch.from_numpy(x) for x in (K0, K1, R_supervision, T[:3, 3]))).numpy()
+                R_supervision, t_supervision = perturb_pose(R_supervision, t_supervision, self.pose_noise_deg, rng)
+            F = fundamental_from_pose(*(torch.from_numpy(x) for x in (K0, K1, R_supervision, t_supervision))).numpy()
             if self.supervision == "depth":
                 depth0 = self._depth(name0, size0, image0.shape)
                 depth1 = self._depth(name1, size1, image1.shape)

@@ -7,7 +7,8 @@
   0 means no surface (never the case inside a closed room, but readers must treat it as unknown);
 - ``sparse/`` a binary COLMAP model: PINHOLE cameras with the exact intrinsics and the
   world-to-camera poses used for rendering (no 3D points);
-- ``pairs-train.txt`` / ``pairs-test.txt`` hloc pairs whose true overlap lies in ``overlap_range``;
+- ``pairs-train.txt`` / ``pairs-test.txt`` (and ``pairs-val.txt`` with ``val_fraction``) hloc pairs whose
+  true overlap lies in ``overlap_range``;
 - ``config.yaml`` the resolved configuration, for provenance.
 
 Overlap of a pair = min over both directions of the share of pixels (on a grid every
@@ -16,8 +17,9 @@ Overlap of a pair = min over both directions of the share of pixels (on a grid e
 Train and test images come from two independent trajectories through the same room, like the
 held-out sequences of the SCENES evaluation: no image, and no near-duplicate view from the same
 stretch of trajectory, is in both splits, while the surfaces are shared, as in fine-tuning on a
-target environment. The first images are the train sequence, the rest the test sequence. For a
-test on an unseen room, render another seed.
+target environment. The first images are the train sequence, then the test sequence, then (with
+``val_fraction`` > 0) a validation sequence along a third trajectory of the same room, on which settings
+are chosen so that the test pairs stay unseen. For a test on an unseen room, render another seed.
 
 Everything is deterministic for a seed; each image draws its sensor noise from its own stream.
 """
@@ -49,6 +51,7 @@ DEFAULTS = {
     "focal": 500.0,  # pixels, fx = fy; the principal point is the image centre
     "supersample": 1,  # >1 renders colour on a finer grid to anti-alias silhouettes (costs its square)
     "test_fraction": 0.25,
+    "val_fraction": 0.0,  # > 0: a third trajectory for validation (it shapes the room, so 0 keeps old renders)
     "overlap_range": [0.1, 0.7],
     "pairs_per_image": 5,
     "overlap_grid_step": 8,
@@ -123,8 +126,9 @@ def _check(conf, source):
     problems = []
     if not 0 <= low < high <= 1:
         problems.append(f"overlap_range {conf['overlap_range']} must satisfy 0 <= low < high <= 1")
-    if not 0 < conf["test_fraction"] < 1:
-        problems.append(f"test_fraction {conf['test_fraction']} must be in (0, 1)")
+    if not 0 < conf["test_fraction"] < 1 or not 0 <= conf["val_fraction"] < 1 - conf["test_fraction"]:
+        problems.append(f"test_fraction {conf['test_fraction']} must be in (0, 1) and val_fraction "
+                        f"{conf['val_fraction']} in [0, 1 - test_fraction)")
     if conf["num_images"] < 4:
         problems.append(f"num_images {conf['num_images']} must be at least 4")
     if min(conf["image_size"]) < 16 or conf["focal"] <= 0 or conf["supersample"] < 1 or conf["overlap_grid_step"] < 1:
@@ -254,14 +258,20 @@ def main(config, output_dir, num_images=None, seed=None):
     width, height = conf["image_size"]
     K = intrinsics(conf)
 
-    # Independent streams, so e.g. the number of images never changes the room or the noise of image 0.
-    scene_seq, train_seq, test_seq, pairs_seq, sensor_seq = np.random.SeedSequence(conf["seed"]).spawn(5)
+    # Independent streams, so e.g. the number of images never changes the room or the noise of image 0
+    # (a SeedSequence's k-th child is the same however many are spawned: the validation stream is new).
+    scene_seq, train_seq, test_seq, pairs_seq, sensor_seq, val_seq = np.random.SeedSequence(conf["seed"]).spawn(6)
+    splits = ("train", "test", "val") if conf["val_fraction"] > 0 else ("train", "test")
     trajectories = [LoopTrajectory(np.random.default_rng(s), conf["scene"]["room_size"], conf["motion"])
-                    for s in (train_seq, test_seq)]
+                    for s in (train_seq, test_seq, val_seq)[:len(splits)]]
     quads, pyramids, density = build_scene(np.random.default_rng(scene_seq), conf["scene"],
                                            np.vstack([trajectory.loop_xy for trajectory in trajectories]))
     num_test = min(max(2, int(round(conf["num_images"] * conf["test_fraction"]))), conf["num_images"] - 2)
-    split_sizes = [conf["num_images"] - num_test, num_test]
+    num_val = int(round(conf["num_images"] * conf["val_fraction"]))
+    if conf["val_fraction"] > 0 and not 2 <= num_val <= conf["num_images"] - num_test - 2:
+        raise ConfigError(f"val_fraction {conf['val_fraction']} of {conf['num_images']} images leaves fewer than "
+                          "2 images in a split")
+    split_sizes = [conf["num_images"] - num_test - num_val, num_test, num_val][:len(splits)]
     frames = [(trajectory, time) for trajectory, size in zip(trajectories, split_sizes) for time in range(size)]
     names = [f"{i:06d}.png" for i in range(len(frames))]
     sensor_streams = sensor_seq.spawn(len(frames))
@@ -291,7 +301,7 @@ def main(config, output_dir, num_images=None, seed=None):
 
     pairs_rng = np.random.default_rng(pairs_seq)
     offset = 0
-    for split, size in zip(("train", "test"), split_sizes):
+    for split, size in zip(splits, split_sizes):
         members = slice(offset, offset + size)
         overlap = overlap_matrix(grid_depths[members], K, R_all[members], t_all[members], step)
         pairs = select_pairs(overlap, pairs_rng, conf["overlap_range"], conf["pairs_per_image"])

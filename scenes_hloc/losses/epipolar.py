@@ -72,8 +72,10 @@ def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
 
     'bce': binary cross-entropy of each valid row (one classification of an image0 cell over all image1
     cells: summed over the row), averaged over the rows;
-    'focal': LoFTR's sparse focal loss on the positive entries only (mean).
-    Returns a scalar (0 when no row is valid, keeping the graph).
+    'focal': LoFTR's sparse focal loss on the positive entries of the valid rows only (mean).
+    Only ``rows`` count in either form: a target entry outside them (a depth-supervised sample of a mixed
+    batch, a row whose line misses image1) is ignored. Returns a scalar (0 when no row is valid, keeping
+    the graph).
     """
     conf = {**defaults, **(conf or {})}
     p = conf_matrix.clamp(1e-6, 1 - 1e-6)
@@ -83,7 +85,7 @@ def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
         entry = -(target * p.log() + (~target) * (1 - p).log())
         return entry[rows].sum(-1).mean()
     if conf["coarse_loss"] == "focal":
-        positives = p[target]
+        positives = p[target & rows[..., None]]
         return (-conf["focal_alpha"] * (1 - positives) ** conf["focal_gamma"] * positives.log()).mean()
     raise ValueError(f"Unknown coarse_loss '{conf['coarse_loss']}'; expected 'bce' or 'focal'.")
 

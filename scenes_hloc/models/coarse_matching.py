@@ -151,7 +151,11 @@ class CoarseMatching(nn.Module):
         }
 
     def pad_with_ground_truth(self, b_ids, i_ids, j_ids, mconf, data, mask_c0, mask_c1):
-        """Training: keep a random subset of predictions and add random ground-truth pairs (mconf 0)."""
+        """Training: keep a random subset of predictions and add random ground-truth pairs (mconf 0).
+
+        A batch whose depth samples found no ground-truth cell (no overlap, empty depth) keeps predictions
+        only, up to the whole budget.
+        """
         n, length, source = data["conf_matrix"].shape
         if mask_c0 is None:
             max_candidates = n * max(length, source)
@@ -162,12 +166,16 @@ class CoarseMatching(nn.Module):
         if pad_min >= n_train:
             raise ValueError(f"train_pad_num_gt_min ({pad_min}) must be below the training match budget ({n_train})")
         device = b_ids.device
-        n_pred = len(b_ids)
-        if n_pred <= n_train - pad_min:
+        n_pred, n_gt = len(b_ids), len(data["spv_b_ids"])
+        budget = n_train - pad_min if n_gt else n_train
+        if n_pred <= budget:
             keep = torch.arange(n_pred, device=device)
         else:
-            keep = torch.randint(n_pred, (n_train - pad_min,), device=device)
-        gt_pick = torch.randint(len(data["spv_b_ids"]), (max(n_train - n_pred, pad_min),), device=device)
-        gt_conf = torch.zeros(len(data["spv_b_ids"]), device=device)
+            keep = torch.randint(n_pred, (budget,), device=device)
+        if n_gt:
+            gt_pick = torch.randint(n_gt, (max(n_train - n_pred, pad_min),), device=device)
+        else:
+            gt_pick = torch.zeros(0, dtype=torch.long, device=device)
+        gt_conf = torch.zeros(n_gt, device=device)
         return [torch.cat([pred[keep], gt[gt_pick]]) for pred, gt in (
             (b_ids, data["spv_b_ids"]), (i_ids, data["spv_i_ids"]), (j_ids, data["spv_j_ids"]), (mconf, gt_conf))]

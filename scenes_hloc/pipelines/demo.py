@@ -1,20 +1,26 @@
 """``scenes-hloc demo``: the paper's protocol in miniature, with nothing downloaded.
 
-1. render the new domain (synth_drone) with train/test splits, and fresh source-domain data
-   (synth_indoor) for the control;
+1. render the new domain (synth_drone: train, test and validation trajectories of one hall) and fresh
+   source-domain data (synth_indoor) for the control;
 2. evaluate SIFT and the shipped base model (``scenes_base``) on the new domain's test split;
-3. SCENES fine-tuning with pose supervision on the train split;
-4. SCENES bootstrapping: F from the base model's own matches (no poses), then fine-tuning;
-4b. control: the same number of steps on source-domain data with the original losses;
-5. a table laid out like the paper's Table 1 (results.json, results.md);
-6. before/after match pictures coloured by epipolar error;
-7. the hloc-format pipeline with the fine-tuned model: dense matching + pycolmap reconstruction.
+3. controls with the same steps and input size as the SCENES rows: ``bn_adapt`` (the new domain's train
+   images through the network in train mode, no weight update: BatchNorm statistics only) and
+   ``source_control`` (source-domain pairs with the original losses);
+4. SCENES fine-tuning with pose supervision on the train split;
+5. SCENES bootstrapping: F from the base model's own matches (no poses), then fine-tuning;
+6. a table laid out like the paper's Table 1, and the gains of the SCENES rows over the base and over
+   ``bn_adapt`` (results.json, results.md);
+7. before/after match pictures coloured by epipolar error;
+8. the hloc-format pipeline with the fine-tuned model: dense matching + pycolmap reconstruction.
 
-The peer baselines are left out to keep within 15 minutes; ``benchmarks/bench_matchers.py`` scores them on
-the same test pairs.
+Optional rows: ``scenes_pose_eval_size`` (pose fine-tuning at the size the rows are matched at) and
+``scenes_pose_<ablation>`` (the paper's ablations, ``ABLATIONS``). Settings are chosen with
+``split: val`` (the validation trajectory), never on the test pairs. The peer baselines are left out to keep
+the time; ``benchmarks/bench_matchers.py`` scores them on the same test pairs.
 """
 import copy
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -22,7 +28,7 @@ from pathlib import Path
 import torch
 
 from .. import logger, match_dense, reconstruction
-from ..config import deep_update, resolve_bases
+from ..config import check_unchanged, deep_update, merge, resolve_bases
 from ..data import synthetic
 from ..evaluate import SUMMARY_KEYS, ground_truth
 from ..evaluate import main as evaluate
@@ -36,67 +42,78 @@ from ..training import bootstrap, trainer
 from ..viz import plot_matches
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-ROWS = ("sift", "base", "source_control", "scenes_pose", "scenes_bootstrap")
+ROWS = ("sift", "base", "bn_adapt", "source_control", "scenes_pose", "scenes_bootstrap")
+REFERENCES = ("base", "bn_adapt")  # what the gains of the fine-tuned rows are measured against
 EPI_THRESHOLD = 5e-4
+GAIN_KEYS = ("auc@5", "auc@10", "auc@20", "precision")
 
 conf = {
-    "image_size": [320, 240],
+    "image_size": [320, 240],  # renders, and the input size of every fine-tuning row and control
     "focal": 250.0,
-    "num_images": 200,  # new domain: 150 train + 50 test images
-    "seed": 11,
+    "num_images": 250,  # new domain: 150 train + 50 test + 50 validation images, three trajectories
+    "test_fraction": 0.2,
+    "val_fraction": 0.2,
+    "seed": 11,  # renders and training
+    "split": "test",  # pairs the rows are scored on: 'test', or 'val' to choose settings
     "test_pairs": 80,
-    "bootstrap_pairs": 200,  # train pairs whose F the base model estimates
-    "steps": 200,  # fine-tuning steps of every adapted row (and of the control)
+    "bootstrap_pairs": 200,  # train pairs whose F the base model estimates, evenly spaced along the trajectory
+    "steps": 200,  # fine-tuning steps of every adapted row and control
     "batch_size": 2,
-    "lr": 3.0e-5,  # paper: 1e-4 (batch 12); at batch 2 it cost the previous base more than fine-tuning won back (README)
+    "lr": 3.0e-5,  # paper: 1e-4 (batch 12); README: the sweep behind it
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
     "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 1.0},
-    # the learned matchers run in fast mode to fit 15 minutes: bf16 (against fp32 it moved single rows'
-    # AUC@10 by up to 5 points, the noise of 80 pairs, and every gain over the base held) at a long side of
-    # 640, the fine-tuned conf's (the base's own 960 would triple the matching time); README
+    # the learned matchers run in fast mode: bf16 (where native; fp32 elsewhere) at a long side of 640, the
+    # fine-tuned conf's (the base's own 960 would triple the matching time); README
     "matcher": {"precision": "bf16", "min_long_side": 640},
+    "eval_size": [640, 480],  # input size of the optional row fine-tuned at the matching size
+    "report": True,  # match pictures and the SfM of the test images (benchmarks that only need the table skip it)
 }
 
-ABLATIONS = {
-    "no-argmax": {"argmax": False},
-    "lambda0": {"lambda": 0.0},
-    "lambda1": {"lambda": 1.0},
-    "theta1": {"theta": 1.0},
+ABLATIONS = {  # the paper's ablations of pose-supervised SCENES: row scenes_pose_<name>
+    "no-argmax": {"loss": {"argmax": False}},
+    "lambda0": {"loss": {"lambda": 0.0}},
+    "lambda1": {"loss": {"lambda": 1.0}},
+    "theta1": {"loss": {"theta": 1.0}},
+    "theta3sqrt2": {"loss": {"theta": 3 * math.sqrt(2)}},
+    "noise1deg": {"data": {"pose_noise_deg": 1.0}},
+    "noise2deg": {"data": {"pose_noise_deg": 2.0}},
 }
+OPTIONAL_ROWS = ("scenes_pose_eval_size", *(f"scenes_pose_{name}" for name in ABLATIONS))
 
 
-def render(name, output, seed, num_images):
+def render(name, output, settings, **overrides):
     domain = resolve_bases(CONFIGS / f"{name}.yaml")
-    deep_update(domain, {"seed": seed, "num_images": num_images, "image_size": conf["image_size"],
-                         "focal": conf["focal"], "overlap_grid_step": 4})
+    deep_update(domain, {"seed": settings["seed"], "image_size": settings["image_size"], "focal": settings["focal"],
+                         "num_images": settings["num_images"], "overlap_grid_step": 4, **overrides})
     return synthetic.main(domain, output) if not (output / "sparse").exists() else output
 
 
-def finetune_config(output, datasets, loss=None, steps=None, lr=None):
+def finetune_config(settings, output, datasets, loss=None, optim=None, image_size=None):
     return {
-        "seed": conf["seed"], "output": str(output),
+        "seed": settings["seed"], "output": str(output),
         "model": {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt"),
                   "train_pad_num_gt_min": 100},
-        "data": {"image_size": conf["image_size"], "train": datasets},
-        "loss": {**conf["loss"], **(loss or {})},
-        "optim": {"lr": lr or conf["lr"], "weight_decay": 0.01, "batch_size": conf["batch_size"],
-                  "steps": steps or conf["steps"], "warmup_steps": 20, "grad_clip": 0.5, "precision": "bf16"},
+        "data": {"image_size": image_size or settings["image_size"], "train": datasets},
+        "loss": {**settings["loss"], **(loss or {})},
+        "optim": {"lr": settings["lr"], "weight_decay": 0.01, "batch_size": settings["batch_size"],
+                  "steps": settings["steps"], "warmup_steps": 20, "grad_clip": 0.5, "precision": "bf16",
+                  **(optim or {})},
         "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0},
     }
 
 
-def learned_conf(weights):
+def learned_conf(weights, settings=None):
     """The shipped base's matcher conf with other weights, in the demo's fast mode."""
-    return get_conf("scenes_base", weights=str(weights), **conf["matcher"])
+    return get_conf("scenes_base", weights=str(weights), **(settings or conf)["matcher"])
 
 
-def pictures(output, drone, pair, weights):
+def pictures(output, drone, pair, weights, settings):
     """Before/after match pictures of one test pair, green below the precision threshold."""
     images = posed_images(read_model(drone / "sparse"))
     info0, info1 = images[pair[0]], images[pair[1]]
     image0, image1 = (read_image(drone / "images" / name) for name in pair)
     for row, weight in weights.items():
-        matcher_conf = learned_conf(weight)
+        matcher_conf = learned_conf(weight, settings)
         kpts0, kpts1, _ = match_image_pair(load_model(matcher_conf["model"]), image0, image1,
                                            matcher_conf["preprocessing"])
         E = torch.from_numpy(ground_truth(info0, info1)[2])
@@ -105,10 +122,10 @@ def pictures(output, drone, pair, weights):
         plot_matches(output / f"matches_{row}.png", image0, image1, kpts0, kpts1, errors, EPI_THRESHOLD, title=row)
 
 
-def reconstruct(output, drone, pairs, weights):
-    """hloc-format dense matching of the test pairs, then pycolmap SfM of the test images (step 7)."""
+def reconstruct(output, drone, pairs, weights, settings):
+    """hloc-format dense matching of the test pairs, then pycolmap SfM of the test images."""
     conf_dense = copy.deepcopy(match_dense.confs["scenes"])
-    conf_dense["model"].update(weights=str(weights), **conf["matcher"])
+    conf_dense["model"].update(weights=str(weights), **settings["matcher"])
     sfm = output / "sfm"
     features, matches = match_dense.main(conf_dense, pairs, drone / "images", export_dir=sfm)
     names = sorted({name for pair in parse_pairs(pairs) for name in pair})
@@ -127,101 +144,186 @@ def reconstruct(output, drone, pairs, weights):
     return summary
 
 
-def table(results):
-    """Markdown table like the paper's Table 1, with the gains of the adapted rows over the base."""
-    keys = ("auc@5", "auc@10", "auc@20", "precision")
+def gains(rows):
+    """{row: {reference: {key: row - reference}}}: the fine-tuned rows over the base and over bn_adapt,
+    bn_adapt over the base (references absent from ``rows`` are left out)."""
+    table = {}
+    for row, values in rows.items():
+        if row.startswith("scenes"):
+            references = [r for r in REFERENCES if r in rows]
+        else:
+            references = ["base"] if row == "bn_adapt" and "base" in rows else []
+        if references:
+            table[row] = {r: {k: values[k] - rows[r][k] for k in GAIN_KEYS} for r in references}
+    return table
+
+
+def table(rows, row_gains):
+    """Markdown: the rows like the paper's Table 1, then each gain with what it is measured against."""
     lines = ["| method | AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|---|"]
-    for row, values in results.items():
-        lines.append(f"| {row} | " + " | ".join(f"{values[k]:.1f}" for k in keys) + " |")
-        if row.startswith("scenes") and "base" in results:
-            lines.append("| +x | " + " | ".join(f"{values[k] - results['base'][k]:+.1f}" for k in keys) + " |")
+    lines += [f"| {row} | " + " | ".join(f"{values[k]:.1f}" for k in GAIN_KEYS) + " |" for row, values in rows.items()]
+    if row_gains:
+        lines += ["", "| gain | over | AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|---|---|"]
+        for row, references in row_gains.items():
+            lines += [f"| {row} | {reference} | " + " | ".join(f"{delta[k]:+.1f}" for k in GAIN_KEYS) + " |"
+                      for reference, delta in references.items()]
     return "\n".join(lines)
 
 
-def main(output=None, ablation=None, steps=None, lr=None):
-    """Run the demo into ``output`` (default: a fresh temporary folder); returns the results dict.
+def check_rows(rows):
+    unknown = [row for row in rows if row not in ROWS + OPTIONAL_ROWS]
+    if unknown:
+        raise ValueError(f"Unknown demo rows {unknown}; available: {', '.join(ROWS + OPTIONAL_ROWS)}")
 
-    ``steps`` and ``lr`` replace conf's for every fine-tuning run (the adapted rows and the control)."""
+
+def main(output=None, rows=ROWS, overrides=None):
+    """Run the demo's ``rows`` into ``output`` (default: a fresh temporary folder) with ``overrides`` of
+    ``conf`` (e.g. {"seed": 12, "lr": 1e-4, "split": "val"}); returns {"conf", "rows", "gains"}.
+
+    An output folder keeps the configuration it was made with: other overrides into it are refused, while
+    further rows may be added.
+    """
     start = time.perf_counter()
+    settings = merge(conf, overrides, "demo overrides")
+    check_rows(rows)
+    if settings["split"] not in ("test", "val"):
+        raise ValueError(f"demo split must be 'test' or 'val', got '{settings['split']}'")
     output = Path(output) if output is not None else Path(tempfile.mkdtemp(prefix="scenes-demo-"))
     output.mkdir(parents=True, exist_ok=True)
     logger.info("Demo output in %s", output)
-    if ablation is not None and ablation not in ABLATIONS:
-        raise ValueError(f"Unknown ablation '{ablation}'; available: {', '.join(ABLATIONS)}")
+    recorded = output / "demo-config.json"
+    if recorded.exists():
+        check_unchanged(json.loads(recorded.read_text()), json.loads(json.dumps(settings)), str(recorded))
+    with atomic_write(recorded) as tmp:
+        tmp.write_text(json.dumps(settings, indent=1))
     base_weights = PACKAGED_WEIGHTS / "scenes_base.pt"
     if not base_weights.exists():
         raise FileNotFoundError(f"The shipped base model {base_weights} is missing; reinstall the package or "
                                 "re-create it with `scenes-hloc finetune --config configs/pretrain_scenes_base.yaml`.")
 
-    # 1. data: the new domain, and source-domain pairs for the control
-    drone = render("synth_drone", output / "data" / "drone", conf["seed"], conf["num_images"])
-    indoor = render("synth_indoor", output / "data" / "indoor", conf["seed"], conf["num_images"])
-    test_pairs = output / "pairs-test.txt"
-    write_pairs(test_pairs, parse_pairs(drone / "pairs-test.txt")[:conf["test_pairs"]])
-    bootstrap_pairs = output / "pairs-bootstrap.txt"
-    train_pairs = parse_pairs(drone / "pairs-train.txt")  # in trajectory order: take them evenly spaced
-    write_pairs(bootstrap_pairs, train_pairs[::max(1, len(train_pairs) // conf["bootstrap_pairs"])][:conf["bootstrap_pairs"]])
+    # 1. data: the new domain with its three trajectories, and source-domain pairs for the control
+    drone = render("synth_drone", output / "data" / "drone", settings,
+                   test_fraction=settings["test_fraction"], val_fraction=settings["val_fraction"])
+    eval_pairs = output / f"pairs-{settings['split']}.txt"
+    write_pairs(eval_pairs, parse_pairs(drone / f"pairs-{settings['split']}.txt")[:settings["test_pairs"]])
 
     def lap(step):
         logger.info("Demo: %s (%.1f min)", step, (time.perf_counter() - start) / 60)
 
     def run_eval(name, weights=None):
-        results = evaluate(drone / "images", drone / "sparse", test_pairs,
-                           conf=learned_conf(weights) if weights is not None else "sift",
+        results = evaluate(drone / "images", drone / "sparse", eval_pairs,
+                           conf=learned_conf(weights, settings) if weights is not None else "sift",
                            epi_threshold=EPI_THRESHOLD, output=output / "eval" / f"{name}.json")
         lap(f"{name} evaluated")
         return {k: results[k] for k in SUMMARY_KEYS}
 
-    results = {}
-    # 2. baselines
-    results["sift"] = run_eval("sift")
-    results["base"] = run_eval("base", base_weights)
+    def finetune(name, datasets, **options):
+        weights = trainer.main(finetune_config(settings, output / "runs" / name, datasets, **options), resume=True)
+        lap(f"{name} trained")
+        return weights
 
-    # 3. pose-supervised SCENES
-    pose_run = output / "runs" / "scenes_pose"
-    pose_weights = trainer.main(finetune_config(pose_run, [{"collection": str(drone), "supervision": "pose"}],
-                                                steps=steps, lr=lr), resume=True)
-    results["scenes_pose"] = run_eval("scenes_pose", pose_weights)
+    pose_data = {"collection": str(drone), "supervision": "pose"}
 
-    # 4. bootstrapped SCENES: F from the base model's matches on the train pairs
-    supervision = bootstrap.main(conf["bootstrap"], learned_conf(base_weights),
-                                 drone / "images", bootstrap_pairs, output / "bootstrap.h5")
-    lap("bootstrap supervision")
-    boot_run = output / "runs" / "scenes_bootstrap"
-    boot_data = {"collection": str(drone), "supervision": "bootstrap", "pairs": str(bootstrap_pairs.resolve()),
-                 "bootstrap": str(supervision.resolve())}
-    boot_weights = trainer.main(finetune_config(boot_run, [boot_data], steps=steps, lr=lr), resume=True)
-    results["scenes_bootstrap"] = run_eval("scenes_bootstrap", boot_weights)
+    def bootstrapped():
+        pairs = output / "pairs-bootstrap.txt"
+        train_pairs = parse_pairs(drone / "pairs-train.txt")  # in trajectory order: take them evenly spaced
+        spacing = max(1, len(train_pairs) // settings["bootstrap_pairs"])
+        write_pairs(pairs, train_pairs[::spacing][:settings["bootstrap_pairs"]])
+        supervision = bootstrap.main(settings["bootstrap"], learned_conf(base_weights, settings),
+                                     drone / "images", pairs, output / "bootstrap.h5")
+        lap("bootstrap supervision")
+        return finetune("scenes_bootstrap", [{"collection": str(drone), "supervision": "bootstrap",
+                                              "pairs": str(pairs.resolve()), "bootstrap": str(supervision.resolve())}])
 
-    # 4b. control: as many steps of source-domain training with the original losses
-    control_run = output / "runs" / "source_control"
-    control_weights = trainer.main(finetune_config(control_run, [{"collection": str(indoor), "supervision": "depth"}],
-                                                   loss={}, steps=steps, lr=lr), resume=True)
-    results["source_control"] = run_eval("source_control", control_weights)
+    def source_control():
+        indoor = render("synth_indoor", output / "data" / "indoor", settings)
+        return finetune("source_control", [{"collection": str(indoor), "supervision": "depth"}], loss={})
 
-    if ablation is not None:
-        ablation_run = output / "runs" / f"scenes_pose_{ablation}"
-        ablation_weights = trainer.main(finetune_config(ablation_run, [{"collection": str(drone), "supervision": "pose"}],
-                                                        loss=ABLATIONS[ablation], steps=steps, lr=lr), resume=True)
-        results[f"scenes_pose_{ablation}"] = run_eval(f"scenes_pose_{ablation}", ablation_weights)
+    def ablation(name):
+        variant = ABLATIONS[name]
+        return finetune(f"scenes_pose_{name}", [{**pose_data, **variant.get("data", {})}], loss=variant.get("loss"))
 
-    # 5. tables
-    ordered = {row: results[row] for row in (*ROWS, *(r for r in results if r not in ROWS))}
+    weights_of = {
+        "base": lambda: base_weights,
+        # BatchNorm-only: the same train pairs and steps as scenes_pose; the forward needs no poses
+        "bn_adapt": lambda: finetune("bn_adapt", [pose_data], optim={"update": "batchnorm"}),
+        "source_control": source_control,
+        "scenes_pose": lambda: finetune("scenes_pose", [pose_data]),
+        "scenes_bootstrap": bootstrapped,
+        "scenes_pose_eval_size": lambda: finetune("scenes_pose_eval_size", [pose_data],
+                                                  image_size=settings["eval_size"]),
+        **{f"scenes_pose_{name}": (lambda name=name: ablation(name)) for name in ABLATIONS},
+    }
+    results, weights = {}, {}
+    for row in (r for r in ROWS + OPTIONAL_ROWS if r in rows):  # the table's order, whatever the request's
+        if row == "sift":
+            results[row] = run_eval("sift")
+            continue
+        weights[row] = weights_of[row]()
+        results[row] = run_eval(row, weights[row])
+
+    row_gains = gains(results)
+    summary = {"conf": settings, "rows": results, "gains": row_gains}
     with atomic_write(output / "results.json") as tmp:
-        tmp.write_text(json.dumps(ordered, indent=1))
-    markdown = table(ordered)
+        tmp.write_text(json.dumps(summary, indent=1))
+    markdown = table(results, row_gains)
     with atomic_write(output / "results.md") as tmp:
-        tmp.write_text(f"# SCENES demo: new domain synth_drone, {results['base']['n_pairs']} test pairs\n\n"
-                       f"{markdown}\n")
+        tmp.write_text(f"# SCENES demo: new domain synth_drone, {settings['split']} split, seed {settings['seed']}, "
+                       f"{next(iter(results.values()))['n_pairs']} pairs\n\n{markdown}\n")
     print(markdown)
 
-    # 6. pictures of the first test pair
-    pair = parse_pairs(test_pairs)[0]
-    pictures(output, drone, pair, {"base": base_weights, "scenes_pose": pose_weights,
-                                   "scenes_bootstrap": boot_weights})
-    # 7. the hloc pipeline with the pose-supervised model
-    sfm = reconstruct(output, drone, test_pairs, pose_weights)
-    with atomic_write(output / "sfm.json") as tmp:
-        tmp.write_text(json.dumps(sfm, indent=1))
+    if settings["report"]:
+        pair = parse_pairs(eval_pairs)[0]
+        pictures(output, drone, pair, {r: weights[r] for r in ("base", "scenes_pose", "scenes_bootstrap") if r in weights},
+                 settings)
+        if "scenes_pose" in weights:
+            sfm = reconstruct(output, drone, eval_pairs, weights["scenes_pose"], settings)
+            with atomic_write(output / "sfm.json") as tmp:
+                tmp.write_text(json.dumps(sfm, indent=1))
     logger.info("Demo finished in %.1f min; results in %s", (time.perf_counter() - start) / 60, output)
-    return ordered
+    return summary
+
+
+def over_seeds(runs):
+    """Mean and sample standard deviation, over runs of ``main`` with different seeds, of every row's and
+    every gain's measures: {"seeds", "rows": {row: {key: [mean, std]}}, "gains": {row: {reference: ...}}}."""
+    def spread(values):
+        mean = sum(values) / len(values)
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else 0.0
+        return [mean, std]
+    first = runs[0]
+    return {"seeds": [run["conf"]["seed"] for run in runs],
+            "rows": {row: {k: spread([run["rows"][row][k] for run in runs]) for k in GAIN_KEYS} for row in first["rows"]},
+            "gains": {row: {ref: {k: spread([run["gains"][row][ref][k] for run in runs]) for k in GAIN_KEYS}
+                            for ref in references} for row, references in first["gains"].items()}}
+
+
+def seeds_table(summary):
+    """Markdown of ``over_seeds``: mean ± std per row, then per gain."""
+    def cell(value, signed=False):
+        return f"{value[0]:+.1f} ± {value[1]:.1f}" if signed else f"{value[0]:.1f} ± {value[1]:.1f}"
+    lines = [f"seeds {', '.join(map(str, summary['seeds']))} (mean ± std)", "",
+             "| method | AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|---|"]
+    lines += [f"| {row} | " + " | ".join(cell(values[k]) for k in GAIN_KEYS) + " |"
+              for row, values in summary["rows"].items()]
+    lines += ["", "| gain | over | AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|---|---|"]
+    for row, references in summary["gains"].items():
+        lines += [f"| {row} | {reference} | " + " | ".join(cell(delta[k], True) for k in GAIN_KEYS) + " |"
+                  for reference, delta in references.items()]
+    return "\n".join(lines)
+
+
+def run_seeds(output, seeds, rows, overrides):
+    """``main`` for seeds conf["seed"] + 0 ... seeds - 1, each into OUTPUT/<settings>_seed-<S> (so an interrupted
+    sweep resumes, and another setting gets other folders), without pictures and SfM; writes and returns
+    (runs, ``over_seeds`` summary)."""
+    label = "_".join(f"{k}-{v}" for k, v in sorted(overrides.items())) or "defaults"
+    runs = []
+    for index in range(seeds):
+        seed = conf["seed"] + index
+        runs.append(main(Path(output) / f"{label}_seed-{seed}", rows=rows,
+                         overrides={**overrides, "seed": seed, "report": False}))
+    summary = over_seeds(runs)
+    with atomic_write(Path(output) / f"{label}.json") as tmp:
+        tmp.write_text(json.dumps({"overrides": overrides, **summary}, indent=1))
+    return runs, summary

@@ -5,7 +5,10 @@ their weights; per sample, F-supervised pairs (``pose`` / ``bootstrap``) get the
 ``(1 - λ)·coarse + λ·fine`` and ``depth`` pairs the original correspondence losses; ASpanFormer adds its
 flow loss on the ground-truth coarse pairs of depth samples and on the pseudo ground truth (the selected
 on-line cells) of F-supervised ones. Batches are a
-pure function of (seed, step, rank), so a resumed run sees exactly the batches it would have seen.
+pure function of (seed, step, rank), and every rank's generator states are checkpointed, so a resumed run
+sees exactly the batches and draws it would have seen; resuming refuses a changed configuration.
+``optim.update: batchnorm`` is the control that separates the losses from their side effects: the same
+batches go through the network in train mode without gradients, so only the BatchNorm statistics adapt.
 Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel.
 """
 import json
@@ -27,6 +30,7 @@ from ..io.pairs import parse_pairs, write_pairs
 from ..losses import aspan_flow, correspondence, epipolar
 from ..models import aspanformer, get_conf, matchformer
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
+from ..models.wrapper import autocast as precision_autocast
 from ..viz import plot_curves
 from . import bootstrap, distributed
 
@@ -53,7 +57,8 @@ defaults = {
         "warmup_steps": 0, "warmup_start": 0.1,  # linear warm-up from warmup_start·lr
         "decay": "constant",  # 'constant' or 'cosine' (to 0.1·lr at the last step)
         "grad_clip": 0.5, "batch_size": 2, "steps": 1000,
-        "precision": "bf16",  # 'bf16' autocast (AMX on CPU, tensor cores on GPU) or 'fp32'
+        "precision": "bf16",  # 'bf16' autocast (AMX / AVX-512 CPUs, GPUs; fp32 where bf16 is not native) or 'fp32'
+        "update": "weights",  # 'weights' (train) or 'batchnorm' (statistics only: no loss, no weight update)
     },
     "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0},
     "bootstrap": dict(bootstrap.confs["paper"]),
@@ -66,9 +71,10 @@ DATASET_DEFAULTS = {
     "supervision": "pose",  # 'pose', 'bootstrap' or 'depth'
     "bootstrap": None,  # supervision h5 (bootstrap), relative to the collection
     "weight": 1.0,  # share of the batch samples drawn from this dataset
-    "pose_noise_deg": 0.0,  # perturb the supervising rotation (ablation)
+    "pose_noise_deg": 0.0,  # perturb the supervising rotation and translation direction (ablation)
     "max_pairs": None,
 }
+UPDATES = ("weights", "batchnorm")
 EVAL_DEFAULTS = {"collection": None, "render": None, "images": "images", "model": "sparse", "pairs": "pairs-test.txt",
                  "max_pairs": 50, "epi_threshold": 5e-4}
 
@@ -84,6 +90,8 @@ def load_config(config):
         conf["data"]["eval"] = config_io.merge(EVAL_DEFAULTS, conf["data"]["eval"], f"{source}: data.eval")
     if conf["optim"]["precision"] not in ("bf16", "fp32"):
         raise config_io.ConfigError(f"{source}: optim.precision must be 'bf16' or 'fp32'.")
+    if conf["optim"]["update"] not in UPDATES:
+        raise config_io.ConfigError(f"{source}: optim.update must be one of {UPDATES}, got '{conf['optim']['update']}'.")
     if not 0 <= conf["loss"]["lambda"] <= 1:
         raise config_io.ConfigError(f"{source}: loss.lambda must lie in [0, 1].")
     return conf
@@ -196,16 +204,38 @@ def coarse_masks(batch, hw_c):
             for k in ("mask0", "mask1")]
 
 
-def training_loss(network, batch, loss_conf, autocast):
-    """Forward one batch (under ``autocast``) and return (loss, {term: value}) for its mix of supervisions.
-
-    The losses themselves run in float32: the epipolar distances need the precision.
-    """
+def network_inputs(batch):
+    """(the network's data dict: images and coarse padding masks, coarse grid size) of a batch."""
     data = {"image0": batch["image0"], "image1": batch["image1"]}
     hw_c = (batch["image0"].shape[2] // 8, batch["image0"].shape[3] // 8)
     masks = coarse_masks(batch, hw_c)
     if masks is not None:
         data["mask0"], data["mask1"] = masks
+    return data, hw_c
+
+
+@torch.no_grad()
+def batchnorm_step(network, batch, autocast, world_size):
+    """The BatchNorm-only control: one train-mode forward without gradients (running statistics move,
+    weights do not); under torchrun the ranks' statistics are averaged so that they stay one model."""
+    data, _ = network_inputs(batch)
+    with autocast:
+        network(data)
+    if world_size > 1:
+        for module in network.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                for buffer in (module.running_mean, module.running_var):
+                    torch.distributed.all_reduce(buffer)
+                    buffer /= world_size
+    return {"matches": torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))}
+
+
+def training_loss(network, batch, loss_conf, autocast):
+    """Forward one batch (under ``autocast``) and return (loss, {term: value}) for its mix of supervisions.
+
+    The losses themselves run in float32: the epipolar distances need the precision.
+    """
+    data, hw_c = network_inputs(batch)
     has_depth = batch["has_depth"].bool()
     if has_depth.any():
         depth_data = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "has_depth")}
@@ -268,10 +298,39 @@ def _weights_payload(network, identity, conf, step):
                               {"step": step, "seed": conf["seed"]})
 
 
-def _training_state(network, identity, conf, optimizer, scheduler, step):
-    state = _weights_payload(network, identity, conf, step)
-    state.update(optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=torch.get_rng_state())
-    return state
+def generator_states(device, world_size):
+    """Every rank's CPU (and CUDA) generator state, in rank order, gathered on every rank."""
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    if world_size == 1:
+        return [state]
+    states = [None] * world_size
+    torch.distributed.all_gather_object(states, state)
+    return states
+
+
+def restore_generator_states(states, rank, world_size, device, checkpoint):
+    if len(states) != world_size:
+        raise config_io.ConfigError(f"{checkpoint} was written by a {len(states)}-process run; resume it with as "
+                                    f"many (torchrun --nproc_per_node {len(states)}), not {world_size}.")
+    torch.set_rng_state(states[rank]["cpu"])
+    if device.type == "cuda" and "cuda" in states[rank]:
+        torch.cuda.set_rng_state(states[rank]["cuda"], device)
+
+
+def check_resumable(output, conf):
+    """Refuse to resume ``output`` with another configuration than the one it was started with.
+
+    ``optim.steps`` may change (extending a run) unless the lr decay depends on it.
+    """
+    previous_path = output / "config.json"
+    if not previous_path.exists():
+        return
+    previous = json.loads(previous_path.read_text())
+    current = json.loads(json.dumps(conf, default=str))
+    ignore = () if conf["optim"]["decay"] == "cosine" else ("optim.steps",)
+    config_io.check_unchanged(previous, current, f"{previous_path} (the run being resumed)", ignore)
 
 
 def evaluate_checkpoint(conf, checkpoint, step, output):
@@ -325,15 +384,14 @@ def main(config, resume=False, device=None):
                                   weight_decay=conf["optim"]["weight_decay"])
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(conf))
     last, start = output / "last.pt", 0
-    bootstrap_files = {}
     if resume and last.exists():
+        check_resumable(output, conf)
         state, header = read_checkpoint(last)
         network.load_state_dict(state)
         optimizer.load_state_dict(header["optimizer"])
         scheduler.load_state_dict(header["scheduler"])
-        torch.set_rng_state(header["rng"])
+        restore_generator_states(header["rng"], rank, world_size, device, last)
         start = header["meta"]["step"]
-        bootstrap_files = {int(k): v for k, v in header["meta"].get("bootstrap_files", {}).items()}
         logger.info("Resumed from %s at step %d", last, start)
     elif resume:
         logger.info("No checkpoint in %s: starting from scratch", output)
@@ -350,16 +408,24 @@ def main(config, resume=False, device=None):
         kept = [r for r in _read_log(log_path) if r["step"] <= start]
         with atomic_write(log_path) as tmp:
             tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=conf["optim"]["precision"] == "bf16")
+    autocast = precision_autocast(conf["optim"]["precision"], device)
+    statistics_only = conf["optim"]["update"] == "batchnorm"
     objective = TrainingObjective(network, conf["loss"], autocast)
-    if world_size > 1:
+    if world_size > 1 and not statistics_only:
         objective = DistributedDataParallel(objective, find_unused_parameters=True)
+    schedule = conf["schedule"]
+    every_bootstrap = schedule["bootstrap_every"]
     step = start
     while step < steps:
+        # iterative bootstrapping: from each boundary on, F comes from the checkpoint of that boundary (the
+        # file names follow from the step, so a resumed run finds, or completes, the round it was in)
+        bootstrap_files = {}
+        if every_bootstrap and step >= every_bootstrap:
+            bootstrap_files = refresh_bootstrap(conf, last, step - step % every_bootstrap, output)
         datasets = build_datasets(conf, bootstrap_files)
         stop = steps
-        if conf["schedule"]["bootstrap_every"]:
-            stop = min(steps, (step // conf["schedule"]["bootstrap_every"] + 1) * conf["schedule"]["bootstrap_every"])
+        if every_bootstrap:
+            stop = min(steps, (step // every_bootstrap + 1) * every_bootstrap)
         sampler = MixtureBatches([len(d) for d in datasets], [s["weight"] for s in conf["data"]["train"]],
                                  conf["optim"]["batch_size"], conf["seed"], step, stop, rank)
         loader = torch.utils.data.DataLoader(torch.utils.data.ConcatDataset(datasets), batch_sampler=sampler,
@@ -373,27 +439,30 @@ def main(config, resume=False, device=None):
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             for key in ("F", "K0", "K1", "T_0to1"):
                 batch[key] = batch[key].float()
-            loss, terms = objective(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), conf["optim"]["grad_clip"])
-            optimizer.step()
-            scheduler.step()
+            if statistics_only:
+                record = batchnorm_step(network, batch, autocast, world_size)
+            else:
+                loss, terms = objective(batch)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), conf["optim"]["grad_clip"])
+                optimizer.step()
+                scheduler.step()
+                record = {"loss": loss.detach(), "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm, **terms}
             step += 1
-            if distributed.is_main() and (step % conf["schedule"]["log_every"] == 0 or step == stop):
+            if distributed.is_main() and (step % schedule["log_every"] == 0 or step == stop):
                 elapsed, tic = time.perf_counter() - tic, time.perf_counter()
-                record = {"kind": "train", "step": step, "loss": loss.item(), "lr": scheduler.get_last_lr()[0],
-                          "grad_norm": float(grad_norm), "pairs_per_s": conf["optim"]["batch_size"] * world_size
-                          * min(conf["schedule"]["log_every"], step - start) / elapsed,
-                          **{k: float(v) for k, v in terms.items()}}
+                record = {"kind": "train", "step": step, **{k: float(v) for k, v in record.items()},
+                          "pairs_per_s": conf["optim"]["batch_size"] * world_size
+                          * min(schedule["log_every"], step - start) / elapsed}
                 with open(log_path, "a") as log:
                     log.write(json.dumps(record) + "\n")
-                progress.set_postfix(loss=f"{record['loss']:.3f}", matches=f"{record['matches']:.0f}")
-            if step % conf["schedule"]["checkpoint_every"] == 0 or step == stop:
-                _checkpoint(conf, network, identity, optimizer, scheduler, step, output, bootstrap_files, world_size)
-        if conf["schedule"]["bootstrap_every"] and step < steps:
-            bootstrap_files = refresh_bootstrap(conf, output / "last.pt", step, output)
-            _checkpoint(conf, network, identity, optimizer, scheduler, step, output, bootstrap_files, world_size)
+                progress.set_postfix({k: f"{record[k]:.3f}" for k in ("loss", "matches") if k in record})
+            evaluation_due = conf["data"]["eval"] is not None and schedule["eval_every"] and (
+                step % schedule["eval_every"] == 0 or step == steps)
+            if step % schedule["checkpoint_every"] == 0 or step == stop or evaluation_due:
+                _checkpoint(conf, network, identity, optimizer, scheduler, step, output, world_size, device,
+                            evaluation_due)
     final = output / "model.pt"
     if distributed.is_main():
         write_checkpoint(final, _weights_payload(network, identity, conf, step))
@@ -415,18 +484,19 @@ def parameters_in_sync(network, world_size):
     return bool(difference == 0)
 
 
-def _checkpoint(conf, network, identity, optimizer, scheduler, step, output, bootstrap_files, world_size):
+def _checkpoint(conf, network, identity, optimizer, scheduler, step, output, world_size, device, evaluate=False):
+    """last.pt with every rank's generator states (collective: every rank calls it), then the evaluation."""
     in_sync = parameters_in_sync(network, world_size)
+    generators = generator_states(device, world_size)
     if not distributed.is_main():
         return
-    state = _training_state(network, identity, conf, optimizer, scheduler, step)
-    state["meta"]["bootstrap_files"] = {str(k): str(v) for k, v in bootstrap_files.items()}
+    state = _weights_payload(network, identity, conf, step)
+    state.update(optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=generators)
     write_checkpoint(output / "last.pt", state)
     record = {"kind": "checkpoint", "step": step, "ranks_in_sync": in_sync, "world_size": world_size}
-    every = conf["schedule"]["eval_every"]
     with open(output / "log.jsonl", "a") as log:
         log.write(json.dumps(record) + "\n")
-        if conf["data"]["eval"] is not None and every and (step % every == 0 or step == conf["optim"]["steps"]):
+        if evaluate:
             results = evaluate_checkpoint(conf, output / "last.pt", step, output)
             log.write(json.dumps({"kind": "eval", "step": step, **{k: v for k, v in results.items() if k != "pairs"}})
                       + "\n")
