@@ -1,7 +1,10 @@
 """``scenes-hloc <command>``: argument parsing only; every command calls one ``main``."""
 import argparse
+import os
 import sys
 from pathlib import Path
+
+from .config import number_argument
 
 
 def _evaluate(args):
@@ -87,6 +90,7 @@ def build_parser():
     from .models import confs
     parser = argparse.ArgumentParser(
         prog="scenes-hloc", description="SCENES: epipolar fine-tuning of detector-free matchers, as an hloc plugin.")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     commands = parser.add_subparsers(dest="command", required=True, metavar="command")
 
     evaluate = commands.add_parser(
@@ -101,10 +105,11 @@ def build_parser():
     source.add_argument("--features", type=Path, help="hloc features.h5 (with --matches)")
     evaluate.add_argument("--matches", type=Path, help="hloc matches.h5 (with --features)")
     evaluate.add_argument("--weights", type=Path, help="checkpoint for --conf matchers that need weights")
-    evaluate.add_argument("--epi-threshold", type=float, default=5e-4,
+    evaluate.add_argument("--epi-threshold", type=number_argument(above=0), default=5e-4,
                           help="precision threshold on the squared symmetric epipolar distance "
                                "(normalised coordinates; 5e-4 indoor, 1e-4 outdoor)")
-    evaluate.add_argument("--ransac-threshold", type=float, default=0.5, help="essential-matrix RANSAC threshold (px)")
+    evaluate.add_argument("--ransac-threshold", type=number_argument(above=0), default=0.5,
+                          help="essential-matrix RANSAC threshold (px)")
     evaluate.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     evaluate.add_argument("--out", type=Path, help="results JSON")
     evaluate.set_defaults(run=_evaluate)
@@ -114,7 +119,8 @@ def build_parser():
         description="Render piecewise-planar textured scenes along a camera trajectory.")
     synth.add_argument("--config", type=Path, required=True, help="domain config, e.g. configs/synth_indoor.yaml")
     synth.add_argument("--output", type=Path, required=True, help="output folder")
-    synth.add_argument("--num-images", type=int, help="override the config's number of images")
+    synth.add_argument("--num-images", type=number_argument(integer=True, minimum=4),
+                       help="override the config's number of images")
     synth.add_argument("--seed", type=int, help="override the config's seed")
     synth.set_defaults(run=_synth)
 
@@ -137,9 +143,12 @@ def build_parser():
     boot.add_argument("--conf", choices=sorted(confs), required=True, help="base matcher conf")
     boot.add_argument("--weights", type=Path, help="checkpoint of the base matcher")
     boot.add_argument("--output", type=Path, required=True, help="supervision h5")
-    boot.add_argument("--ransac-threshold", type=float, help="F RANSAC threshold in pixels (default 0.5)")
-    boot.add_argument("--min-matches", type=int, help="keep pairs with at least this many matches (default 100)")
-    boot.add_argument("--min-inliers", type=int, help="keep pairs with at least this many inliers (default 20)")
+    boot.add_argument("--ransac-threshold", type=number_argument(above=0),
+                      help="F RANSAC threshold in pixels (default 0.5)")
+    boot.add_argument("--min-matches", type=number_argument(integer=True, minimum=0),
+                      help="keep pairs with at least this many matches (default 100)")
+    boot.add_argument("--min-inliers", type=number_argument(integer=True, minimum=0),
+                      help="keep pairs with at least this many inliers (default 20)")
     boot.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     boot.set_defaults(run=_bootstrap)
 
@@ -161,8 +170,8 @@ def build_parser():
     aachen.add_argument("--weights", type=Path, help="checkpoint of the conf's matcher")
     aachen.add_argument("--retrieval", choices=sorted(extract_global.confs),
                         help="global descriptor (default: netvlad if its checkpoint is cached, else gradient_gem)")
-    aachen.add_argument("--num-covis", type=int, default=20)
-    aachen.add_argument("--num-loc", type=int, default=50)
+    aachen.add_argument("--num-covis", type=number_argument(integer=True, minimum=1), default=20)
+    aachen.add_argument("--num-loc", type=number_argument(integer=True, minimum=1), default=50)
     aachen.add_argument("--finetune", action="store_true",
                         help="first fine-tune the base matcher with SCENES on the db images (bootstrapped F)")
     aachen.add_argument("--base-conf", choices=sorted(confs), help="registry conf of the model to fine-tune "
@@ -170,7 +179,7 @@ def build_parser():
     aachen.add_argument("--base-weights", type=Path, help="its checkpoint")
     aachen.add_argument("--megadepth", type=Path, help="original-domain collection mixed into fine-tuning batches")
     aachen.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
-    aachen.add_argument("--num-workers", type=int, help="data loader workers")
+    aachen.add_argument("--num-workers", type=number_argument(integer=True, minimum=0), help="data loader workers")
     aachen.set_defaults(run=_aachen)
 
     export = commands.add_parser(
@@ -193,8 +202,8 @@ def build_parser():
                       help="also fine-tune with this variant of pose-supervised SCENES and add its row (repeatable)")
     demo.add_argument("--eval-size-row", action="store_true",
                       help="also fine-tune with pose supervision at the matching size (640x480) and add its row")
-    demo.add_argument("--steps", type=int, help="fine-tuning steps of every adapted row and control (default 200)")
-    demo.add_argument("--lr", type=float, help="their learning rate (default 3e-5)")
+    demo.add_argument("--steps", type=number_argument(integer=True, minimum=1), help="fine-tuning steps of every adapted row and control (default 200)")
+    demo.add_argument("--lr", type=number_argument(minimum=0), help="their learning rate (default 3e-5)")
     demo.add_argument("--seed", type=int, help="seed of the renders and the training (default 11)")
     demo.add_argument("--split", choices=["test", "val"],
                       help="score on the test pairs (default) or on the validation trajectory (to choose settings)")
@@ -239,11 +248,24 @@ def build_parser():
 
 
 def main(argv=None):
+    """Run one command; an error it raises is printed as one line (exit status 1), its traceback only with
+    ``--debug`` or the environment variable SCENES_HLOC_DEBUG=1."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "evaluate" and (args.features is None) != (args.matches is None):
         parser.error("evaluate: --features and --matches go together")
-    args.run(args)
+    try:
+        args.run(args)
+    except KeyboardInterrupt:
+        raise
+    except Exception as error:
+        if args.debug or os.environ.get("SCENES_HLOC_DEBUG") == "1":
+            raise
+        message = str(error).strip().strip("'\"") or type(error).__name__
+        print(f"scenes-hloc {args.command}: error: {message} ({type(error).__name__}; --debug shows the traceback)",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":

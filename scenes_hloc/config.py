@@ -1,5 +1,6 @@
 """YAML configs merged over defaults in code, with errors that name the file and the key."""
 import copy
+import math
 from pathlib import Path
 
 import yaml
@@ -45,18 +46,21 @@ def _merge(defaults, overrides, source, prefix, open_keys):
     return merged
 
 
-def resolve_bases(path):
+def resolve_bases(path, _chain=()):
     """The YAML mapping of ``path`` with its ``base`` chain applied (``base``: a file relative to it).
 
     A config names at most one base; its keys override the base's recursively, so a run variant
     (an ablation, another dataset) states only what differs.
     """
     path = Path(path)
+    chain = (*_chain, path.resolve())
+    if path.resolve() in _chain:
+        raise ConfigError(f"{_chain[0]}: its base chain loops ({' -> '.join(p.name for p in chain)}).")
     content = load_yaml(path)
     base = content.pop("base", None)
     if base is None:
         return content
-    parent = resolve_bases(path.parent / base)
+    parent = resolve_bases(path.parent / base, chain)
     return deep_update(parent, content)
 
 
@@ -97,3 +101,41 @@ def check_unchanged(previous, current, source, ignore=()):
         listed = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changed.items())
         raise ConfigError(f"{source} was made with another configuration ({listed}). Give a new output folder, "
                           "or delete this one to start afresh.")
+
+
+def check_number(value, key, source, integer=False, minimum=None, maximum=None, above=None):
+    """Raise a ConfigError naming ``source`` and ``key`` unless ``value`` is a finite number (an int with
+    ``integer``) with ``minimum <= value <= maximum`` and ``value > above`` where given."""
+    kind = "an integer" if integer else "a finite number"
+    bounds = [f">= {minimum}" if minimum is not None else None, f"> {above}" if above is not None else None,
+              f"<= {maximum}" if maximum is not None else None]
+    expected = " ".join([kind, *(b for b in bounds if b)])
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if (not number or (integer and not isinstance(value, int)) or not math.isfinite(value)
+            or (minimum is not None and value < minimum) or (maximum is not None and value > maximum)
+            or (above is not None and value <= above)):
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+                hint = " (YAML reads a number like 1e-4 as text: write 1.0e-4)"
+            except ValueError:
+                pass
+        raise ConfigError(f"{source}: '{key}' must be {expected}, got {value!r}{hint}.")
+
+
+def number_argument(integer=False, minimum=None, above=None):
+    """An argparse ``type`` that reads a number and checks it like ``check_number`` (argparse then names the
+    option in its one-line error)."""
+    import argparse
+
+    def parse(text):
+        try:
+            value = int(text) if integer else float(text)
+            check_number(value, "value", "option", integer=integer, minimum=minimum, above=above)
+        except (ValueError, ConfigError) as error:
+            expected = str(error).split("must be ")[-1].split(", got")[0] if isinstance(error, ConfigError) else \
+                ("an integer" if integer else "a number")
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from error
+        return value
+    return parse

@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
+from .config import check_number
 from .geometry import (essential_from_pose, estimate_relative_pose, pose_auc, pose_error, relative_pose,
                        symmetric_epipolar_distance)
 from .io import atomic_write
@@ -99,8 +100,22 @@ def _finite_or_none(value):
     return value if value is None or math.isfinite(value) else None
 
 
-def check_inputs(pairs, images, model_path, image_dir=None, features=None, matches=None):
-    """Fail before any work if a pair names an image absent from the model, the image folder or the h5 files."""
+def check_inputs(pairs, images, model_path, image_dir=None, features=None, matches=None, pairs_path="pairs"):
+    """Fail before any work if a pair is a self-pair or listed twice (either orientation), or names an image
+    absent from the model, the image folder or the h5 files."""
+    selves = [f"{a} {b}" for a, b in pairs if a == b]
+    if selves:
+        raise ValueError(f"{pairs_path}: {len(selves)} pairs match an image with itself, e.g. '{selves[0]}'; "
+                         "a pose benchmark needs two views.")
+    seen, repeated = set(), []
+    for pair in pairs:
+        key = frozenset(pair)
+        if key in seen:
+            repeated.append(" ".join(pair))
+        seen.add(key)
+    if repeated:
+        raise ValueError(f"{pairs_path}: {len(repeated)} pairs are listed more than once (either orientation), "
+                         f"e.g. '{repeated[0]}'; each would count again in every statistic.")
     names = sorted({name for pair in pairs for name in pair})
     missing = [n for n in names if n not in images]
     if missing:
@@ -123,6 +138,29 @@ def check_inputs(pairs, images, model_path, image_dir=None, features=None, match
                 find_pair(hfile, name0, name1)
 
 
+def check_image_size(image, info, name, image_dir, model_path):
+    """The image must have its COLMAP camera's size: intrinsics of another resolution would fail every pair."""
+    width, height = info["size"]
+    if image.shape[:2] != (height, width):
+        raise ValueError(f"{Path(image_dir) / name} is {image.shape[1]}x{image.shape[0]} px but its camera in "
+                         f"{model_path} is {width}x{height}: the intrinsics would not fit (a resized copy?).")
+
+
+KEYPOINT_MARGIN = 2.0  # px beyond the image border that sub-pixel refinement (or noise) may reach
+
+
+def check_keypoints(kpts, info, name, features):
+    """Matched keypoints must be finite and inside their image (hloc pixels: -0.5 ... size - 0.5), give or take
+    ``KEYPOINT_MARGIN``: farther out, they come from another resolution or a coordinate convention bug."""
+    width, height = info["size"]
+    low, high = -0.5 - KEYPOINT_MARGIN, np.array([width, height]) - 0.5 + KEYPOINT_MARGIN
+    inside = np.isfinite(kpts).all(1) & (kpts >= low).all(1) & (kpts <= high).all(1)
+    if not inside.all():
+        bad = kpts[~inside][0].tolist()
+        raise ValueError(f"{features}: {int((~inside).sum())} matched keypoints of {name} are not finite or lie outside "
+                         f"its {width}x{height} camera, e.g. {bad}.")
+
+
 def main(image_dir, model, pairs, features=None, matches=None, conf=None, weights=None, output=None,
          epi_threshold=5e-4, ransac_threshold=0.5, device=None):
     """Evaluate matches from hloc files (``features`` + ``matches``) or from a matcher ``conf``.
@@ -138,7 +176,9 @@ def main(image_dir, model, pairs, features=None, matches=None, conf=None, weight
     pair_list = parse_pairs(pairs)
     if not pair_list:
         raise ValueError(f"Pairs file {pairs} lists no pairs.")
-    check_inputs(pair_list, images, model, image_dir if conf is not None else None, features, matches)
+    check_number(epi_threshold, "epi_threshold", "evaluate", above=0)
+    check_number(ransac_threshold, "ransac_threshold", "evaluate", above=0)
+    check_inputs(pair_list, images, model, image_dir if conf is not None else None, features, matches, pairs)
     if conf is not None:
         matcher = load_model(conf["model"], device)
         grayscale = conf["preprocessing"].get("grayscale", True)
@@ -146,10 +186,14 @@ def main(image_dir, model, pairs, features=None, matches=None, conf=None, weight
     rows = []
     for name0, name1 in tqdm(pair_list, desc="evaluate", unit="pair"):
         if conf is not None:
-            kpts0, kpts1, _ = match_image_pair(matcher, read_image(Path(image_dir) / name0, grayscale),
-                                               read_image(Path(image_dir) / name1, grayscale), conf["preprocessing"])
+            image0, image1 = (read_image(Path(image_dir) / name, grayscale) for name in (name0, name1))
+            for name, image in ((name0, image0), (name1, image1)):
+                check_image_size(image, images[name], name, image_dir, model)
+            kpts0, kpts1, _ = match_image_pair(matcher, image0, image1, conf["preprocessing"])
         else:
             kpts0, kpts1, _ = read_matched_keypoints(features, matches, name0, name1)
+            for name, kpts in ((name0, kpts0), (name1, kpts1)):
+                check_keypoints(kpts, images[name], name, features)
         row = evaluate_matches(kpts0, kpts1, images[name0], images[name1], epi_threshold, ransac_threshold)
         rows.append({"pair": f"{name0} {name1}", **row})
 

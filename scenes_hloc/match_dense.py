@@ -34,13 +34,15 @@ from scipy.spatial import KDTree
 from tqdm import tqdm
 
 from . import logger
+from .config import number_argument
+from .io import exclusive
 from .io.h5 import find_pair, list_h5_names, matches_from_indices, names_to_pair, open_h5, write_features, write_h5
 from .io.pairs import parse_pairs, unique_unordered
 from .matching import preprocess, read_image
 from .models import MODEL_MODULES, default_device, get_conf, load_model
 
 MODEL_NAME = "scenes"  # the hloc matcher module (hloc.matchers.scenes, see hloc_plugin)
-FLUSH_SECONDS = 300  # raw matches reach the disk at least this often, so a crash loses little work
+FLUSH_SECONDS = 60  # raw matches reach the disk at least this often, so a crash loses little work
 
 # registry conf of each matcher (scenes_hloc.models.confs), resolved only when the model is built
 MATCHERS = {
@@ -169,19 +171,21 @@ def match_pairs(conf, pairs, image_dir, match_path, fixed, device=None, num_work
                                          prefetch_factor=4 if num_workers else None,
                                          pin_memory=device.type == "cuda", persistent_workers=False)
     results, last_flush = {}, time.monotonic()
-    for image0, image1, scale0, scale1, index in tqdm(loader, desc="dense matching", unit="pair", smoothing=0.1):
-        pred = model({"image0": image0[None].to(device, non_blocking=True),
-                      "image1": image1[None].to(device, non_blocking=True)})
-        kpts0, kpts1 = pred["keypoints0"].float().cpu().numpy(), pred["keypoints1"].float().cpu().numpy()
-        kpts0 = ((kpts0 + 0.5) * np.asarray(scale0) - 0.5).astype(np.float32)
-        kpts1 = ((kpts1 + 0.5) * np.asarray(scale1) - 0.5).astype(np.float32)
-        if flip[index]:
-            kpts0, kpts1 = kpts1, kpts0
-        results[pairs[index]] = (kpts0, kpts1, pred["scores"].float().cpu().numpy().astype(np.float32))
-        if time.monotonic() - last_flush > FLUSH_SECONDS:
-            _write_raw(match_path, results)
-            last_flush = time.monotonic()
-    _write_raw(match_path, results)
+    try:
+        for image0, image1, scale0, scale1, index in tqdm(loader, desc="dense matching", unit="pair", smoothing=0.1):
+            pred = model({"image0": image0[None].to(device, non_blocking=True),
+                          "image1": image1[None].to(device, non_blocking=True)})
+            kpts0, kpts1 = pred["keypoints0"].float().cpu().numpy(), pred["keypoints1"].float().cpu().numpy()
+            kpts0 = ((kpts0 + 0.5) * np.asarray(scale0) - 0.5).astype(np.float32)
+            kpts1 = ((kpts1 + 0.5) * np.asarray(scale1) - 0.5).astype(np.float32)
+            if flip[index]:
+                kpts0, kpts1 = kpts1, kpts0
+            results[pairs[index]] = (kpts0, kpts1, pred["scores"].float().cpu().numpy().astype(np.float32))
+            if time.monotonic() - last_flush > FLUSH_SECONDS:
+                _write_raw(match_path, results)
+                last_flush = time.monotonic()
+    finally:  # a pair that fails (an undecodable image) keeps the finished ones: a rerun does only the rest
+        _write_raw(match_path, results)
 
 
 def _write_raw(match_path, results):
@@ -351,6 +355,21 @@ def _load_keypoints(path, names):
 
 def match_and_assign(conf, pairs_path, image_dir, match_path, feature_path, feature_paths_refs=(), max_kps=8192,
                      overwrite=False, device=None, num_workers=None):
+    pairs = parse_pairs(pairs_path)
+    if not pairs:
+        raise ValueError(f"Pairs file {pairs_path} lists no pairs: nothing to match.")
+    absent = sorted(n for n in set(chain(*pairs)) if not (Path(image_dir) / n).is_file())
+    if absent:  # checked before any work, not found at the last pair
+        raise FileNotFoundError(f"{len(absent)} images of {pairs_path} are missing from {image_dir}: {absent[:5]}")
+    # which images are new, and so which keypoints the matches index, is decided from the files as they are:
+    # a second writer of the same files waits for this one, then adds to its results
+    with exclusive([match_path, feature_path]):
+        _match_and_assign(conf, pairs_path, image_dir, match_path, feature_path, feature_paths_refs, max_kps,
+                          overwrite, device, num_workers)
+
+
+def _match_and_assign(conf, pairs_path, image_dir, match_path, feature_path, feature_paths_refs, max_kps,
+                      overwrite, device, num_workers):
     for path in feature_paths_refs:
         if not Path(path).exists():
             raise FileNotFoundError(f"Reference feature file {path} does not exist.")
@@ -457,9 +476,10 @@ def add_arguments(parser):
     parser.add_argument("--features", type=str, help="prefix (with --export_dir) or path (with --matches)")
     parser.add_argument("--conf", default="scenes_aachen", choices=sorted(confs))
     parser.add_argument("--weights", type=Path, help="checkpoint of the conf's matcher")
-    parser.add_argument("--max_kps", type=int, default=8192, help="0: keep all keypoints (localisation)")
+    parser.add_argument("--max_kps", type=number_argument(integer=True, minimum=0), default=8192,
+                        help="0: keep all keypoints (localisation)")
     parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--num_workers", type=int)
+    parser.add_argument("--num_workers", type=number_argument(integer=True, minimum=0))
     parser.add_argument("--device")
     return parser
 

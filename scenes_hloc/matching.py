@@ -18,10 +18,24 @@ def read_image(path, grayscale=True):
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"Image {path} does not exist.")
+    if is_truncated_jpeg(path):
+        raise ValueError(f"Image {path} is a truncated JPEG (no end-of-image marker): its decoded bottom would be "
+                         "grey filler. Re-copy or remove it.")
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError(f"Could not decode image {path}.")
     return image if grayscale else image[..., ::-1].copy()
+
+
+def is_truncated_jpeg(path, tail=1024):
+    """A JPEG file (SOI marker first) without the end-of-image marker in its last ``tail`` bytes (cameras may
+    pad after it); libjpeg decodes such a file with grey filler and only a warning on stderr."""
+    with open(path, "rb") as handle:
+        if handle.read(2) != b"\xff\xd8":
+            return False
+        handle.seek(0, 2)
+        handle.seek(max(0, handle.tell() - tail))
+        return b"\xff\xd9" not in handle.read()
 
 
 def preprocess(image, conf):

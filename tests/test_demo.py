@@ -36,6 +36,10 @@ def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
     assert json.loads((tmp_path / "sfm.json").read_text())["images"] > 0
     assert (tmp_path / "data" / "drone" / "pairs-val.txt").read_text().strip()
 
+    # rows already scored in this folder are read back, not recomputed
+    (tmp_path / "eval" / "sift.json").write_text(json.dumps({**saved["rows"]["sift"], "auc@10": -1.0}))
+    assert demo.main(tmp_path, rows=("sift",), overrides={**SMALL, "report": False})["rows"]["sift"]["auc@10"] == -1.0
+
     # the same folder with another setting is refused before any work, naming what changed
     with pytest.raises(ConfigError, match=r"demo-config\.json.*lr: 3e-05 -> 0\.0001"):
         demo.main(tmp_path, rows=("base",), overrides={**SMALL, "lr": 1e-4})

@@ -1,6 +1,8 @@
 import json
 import math
 
+import cv2
+import h5py
 import numpy as np
 import pytest
 
@@ -90,3 +92,30 @@ def test_bad_inputs_fail_before_any_work(tmp_path):
 def test_infinite_medians_are_reported_as_null():
     summary = evaluate.summarize([{"err_R": math.inf, "err_t": math.inf, "precision": None}])
     assert summary["auc@5"] == 0 and summary["precision"] == 0 and math.isinf(summary["median_rot"])
+
+
+def test_pairs_that_would_skew_the_statistics_are_refused(tmp_path):
+    model, pairs, features, matches = _posed_collection(tmp_path, num_pairs=2)
+    selfish = tmp_path / "self.txt"
+    write_pairs(selfish, [("seq/000.png", "seq/001.png"), ("seq/002.png", "seq/002.png")])
+    with pytest.raises(ValueError, match=r"self\.txt: 1 pairs match an image with itself, e.g. 'seq/002.png seq/002"):
+        evaluate.main(tmp_path, model, selfish, features=features, matches=matches)
+    twice = tmp_path / "twice.txt"
+    write_pairs(twice, [("seq/000.png", "seq/001.png"), ("seq/001.png", "seq/000.png")])
+    with pytest.raises(ValueError, match=r"twice\.txt: 1 pairs are listed more than once"):
+        evaluate.main(tmp_path, model, twice, features=features, matches=matches)
+    with pytest.raises(ValueError, match="ransac_threshold"):
+        evaluate.main(tmp_path, model, pairs, features=features, matches=matches, ransac_threshold=0)
+
+
+def test_keypoints_outside_the_camera_and_resized_images_are_named(tmp_path):
+    model, pairs, features, matches = _posed_collection(tmp_path, num_pairs=1)
+    with h5py.File(features, "r+") as hfile:
+        hfile["seq/001.png/keypoints"][0] = [np.nan, 10.0]
+    with pytest.raises(ValueError, match=r"feats\.h5: 1 matched keypoints of seq/001\.png are not finite"):
+        evaluate.main(tmp_path, model, pairs, features=features, matches=matches)
+    for name in ("seq/000.png", "seq/001.png"):  # half-resolution copies of the 640x480 images
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        cv2.imwrite(str(tmp_path / name), np.zeros((240, 320), np.uint8))
+    with pytest.raises(ValueError, match=r"000\.png is 320x240 px but its camera in .* is 640x480"):
+        evaluate.main(tmp_path, model, pairs, conf="sift")

@@ -31,3 +31,47 @@ def atomic_write(path, copy_existing=False):
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+@contextlib.contextmanager
+def exclusive(paths, timeout=None, poll=1.0):
+    """Hold an exclusive lock on each of ``paths`` (a ``NAME.lock`` file beside it) for the block.
+
+    For read-modify-write cycles that span several atomic writes (match_dense): a second process waits, saying
+    which file and process it waits for, and sees the first one's results once it gets the lock. ``timeout``
+    seconds (None: wait forever) then raise a TimeoutError naming the file. Temporary files of an atomic write
+    that a killed process left beside a locked path are removed.
+    """
+    import fcntl
+    import logging
+    import time
+    handles = []
+    try:
+        for path in sorted({Path(p).resolve() for p in paths}):  # one order for every process: no deadlock
+            path.parent.mkdir(parents=True, exist_ok=True)
+            handle = open(path.with_name(path.name + ".lock"), "a+")
+            handles.append(handle)
+            start, told = time.monotonic(), False
+            while True:
+                try:
+                    fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    handle.seek(0)
+                    holder = handle.read().strip() or "another process"
+                    if timeout is not None and time.monotonic() - start > timeout:
+                        raise TimeoutError(f"{path} is being written by {holder}; gave up after {timeout:.0f} s.")
+                    if not told:
+                        logging.getLogger("scenes_hloc").info("Waiting for %s, which %s is writing", path, holder)
+                        told = True
+                    time.sleep(poll)
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"process {os.getpid()}")
+            handle.flush()
+            for stale in path.parent.glob(f".{path.name}.*.tmp"):
+                stale.unlink(missing_ok=True)
+        yield
+    finally:
+        for handle in handles:
+            handle.close()  # closing releases the lock

@@ -23,7 +23,14 @@ def read_model(path):
     if not ({"cameras.bin", "images.bin"} <= found or {"cameras.txt", "images.txt"} <= found):
         raise FileNotFoundError(
             f"{path} is not a COLMAP model: expected cameras.bin + images.bin (or the .txt pair), found {sorted(found)}.")
-    return pycolmap.Reconstruction(path)
+    try:
+        reconstruction = pycolmap.Reconstruction(path)
+    except Exception as error:  # pycolmap's messages do not name the model
+        raise ValueError(f"{path}: not a readable COLMAP model ({type(error).__name__}: {error}).") from error
+    missing = sorted({image.camera_id for image in reconstruction.images.values()} - set(reconstruction.cameras))
+    if missing:
+        raise ValueError(f"{path}: images refer to camera ids {missing[:5]} that cameras.* does not define.")
+    return reconstruction
 
 
 def pinhole_intrinsics(camera):

@@ -97,7 +97,11 @@ def write_features(hfile, name, keypoints, score=None, image_size=None, **datase
 def read_keypoints(path, name):
     """keypoints [K, 2] float32 of image ``name`` in features file ``path``."""
     with open_h5(path) as hfile:
-        return np.asarray(_dataset(hfile, name, "keypoints", "image"), dtype=np.float32).reshape(-1, 2)
+        keypoints = np.asarray(_dataset(hfile, name, "keypoints", "image"))
+    if keypoints.dtype.kind not in "fiu" or keypoints.ndim != 2 or keypoints.shape[1] != 2:
+        raise ValueError(f"{path}: keypoints of image '{name}' are {keypoints.dtype} {keypoints.shape}, expected "
+                         "numbers of shape [K, 2] (x, y).")
+    return keypoints.astype(np.float32)
 
 
 def write_matches(hfile, name0, name1, matches0, matching_scores0, **dense):

@@ -96,10 +96,21 @@ confs = {
 
 
 def default_device(device=None):
-    """The requested device, else cuda if available, else cpu."""
-    if device is not None:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """The requested device, else cuda if available, else cpu; a device this machine lacks is a ValueError."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(device)
+    except RuntimeError as error:
+        raise ValueError(f"Unknown device '{device}'; expected cpu, cuda or cuda:N.") from error
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"Device '{device}' was asked for, but this machine has no CUDA GPU that torch can use "
+                         f"(torch {torch.__version__}); use --device cpu.")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"Device '{device}' does not exist: {torch.cuda.device_count()} CUDA device(s).")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"Device '{device}' is not supported; expected cpu, cuda or cuda:N.")
+    return device
 
 
 def get_conf(name_or_conf, **model_overrides):

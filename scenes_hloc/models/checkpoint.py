@@ -80,6 +80,10 @@ def read_checkpoint(path):
     non_tensors = [k for k, v in state.items() if not isinstance(v, torch.Tensor)]
     if non_tensors:
         raise CheckpointError(f"Checkpoint {path} is not a state dict: non-tensor entries {non_tensors[:SHOWN_KEYS]}")
+    non_finite = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if non_finite:  # a diverged run's weights: they would match nothing, silently
+        raise CheckpointError(f"Checkpoint {path} holds NaN or infinite weights in {len(non_finite)} tensors: "
+                              f"{non_finite[:SHOWN_KEYS]}")
     return {k[len(OFFICIAL_PREFIX):] if k.startswith(OFFICIAL_PREFIX) else k: v for k, v in state.items()}, header
 
 

@@ -193,7 +193,9 @@ def main(output=None, rows=ROWS, overrides=None):
     logger.info("Demo output in %s", output)
     recorded = output / "demo-config.json"
     if recorded.exists():
-        check_unchanged(json.loads(recorded.read_text()), json.loads(json.dumps(settings)), str(recorded))
+        # report only adds pictures and SfM; every other setting shapes the rows
+        check_unchanged(json.loads(recorded.read_text()), json.loads(json.dumps(settings)), str(recorded),
+                        ignore=("report",))
     with atomic_write(recorded) as tmp:
         tmp.write_text(json.dumps(settings, indent=1))
     base_weights = PACKAGED_WEIGHTS / "scenes_base.pt"
@@ -211,10 +213,14 @@ def main(output=None, rows=ROWS, overrides=None):
         logger.info("Demo: %s (%.1f min)", step, (time.perf_counter() - start) / 60)
 
     def run_eval(name, weights=None):
-        results = evaluate(drone / "images", drone / "sparse", eval_pairs,
-                           conf=learned_conf(weights, settings) if weights is not None else "sift",
-                           epi_threshold=EPI_THRESHOLD, output=output / "eval" / f"{name}.json")
-        lap(f"{name} evaluated")
+        scores = output / "eval" / f"{name}.json"
+        if scores.exists():  # written after its row was complete; the folder's settings are fixed, so is the row
+            results = json.loads(scores.read_text())
+        else:
+            results = evaluate(drone / "images", drone / "sparse", eval_pairs,
+                               conf=learned_conf(weights, settings) if weights is not None else "sift",
+                               epi_threshold=EPI_THRESHOLD, output=scores)
+            lap(f"{name} evaluated")
         return {k: results[k] for k in SUMMARY_KEYS}
 
     def finetune(name, datasets, **options):
@@ -274,8 +280,8 @@ def main(output=None, rows=ROWS, overrides=None):
 
     if settings["report"]:
         pair = parse_pairs(eval_pairs)[0]
-        pictures(output, drone, pair, {r: weights[r] for r in ("base", "scenes_pose", "scenes_bootstrap") if r in weights},
-                 settings)
+        shown = ("base", "scenes_pose", "scenes_bootstrap")
+        pictures(output, drone, pair, {r: weights[r] for r in shown if r in weights}, settings)
         if "scenes_pose" in weights:
             sfm = reconstruct(output, drone, eval_pairs, weights["scenes_pose"], settings)
             with atomic_write(output / "sfm.json") as tmp:
@@ -293,7 +299,8 @@ def over_seeds(runs):
         return [mean, std]
     first = runs[0]
     return {"seeds": [run["conf"]["seed"] for run in runs],
-            "rows": {row: {k: spread([run["rows"][row][k] for run in runs]) for k in GAIN_KEYS} for row in first["rows"]},
+            "rows": {row: {k: spread([run["rows"][row][k] for run in runs]) for k in GAIN_KEYS}
+                     for row in first["rows"]},
             "gains": {row: {ref: {k: spread([run["gains"][row][ref][k] for run in runs]) for k in GAIN_KEYS}
                             for ref in references} for row, references in first["gains"].items()}}
 

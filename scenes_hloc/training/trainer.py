@@ -11,6 +11,7 @@ sees exactly the batches and draws it would have seen; resuming refuses a change
 batches go through the network in train mode without gradients, so only the BatchNorm statistics adapt.
 Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel.
 """
+import functools
 import json
 import math
 import time
@@ -24,7 +25,7 @@ from tqdm import tqdm
 
 from .. import config as config_io
 from .. import logger
-from ..data.pairs_dataset import PairDataset
+from ..data.pairs_dataset import SUPERVISIONS, PairDataset
 from ..io import atomic_write
 from ..io.pairs import parse_pairs, write_pairs
 from ..losses import aspan_flow, correspondence, epipolar
@@ -82,19 +83,64 @@ EVAL_DEFAULTS = {"collection": None, "render": None, "images": "images", "model"
 def load_config(config):
     conf = config_io.load(config, defaults)
     source = config if not isinstance(config, dict) else "config dict"
+    if not isinstance(conf["data"]["train"], list) or not conf["data"]["train"]:
+        raise config_io.ConfigError(f"{source}: data.train must list at least one dataset.")
     conf["data"]["train"] = [config_io.merge(DATASET_DEFAULTS, d, f"{source}: data.train[{i}]")
                              for i, d in enumerate(conf["data"]["train"])]
-    if not conf["data"]["train"]:
-        raise config_io.ConfigError(f"{source}: data.train lists no dataset.")
     if conf["data"]["eval"] is not None:
         conf["data"]["eval"] = config_io.merge(EVAL_DEFAULTS, conf["data"]["eval"], f"{source}: data.eval")
-    if conf["optim"]["precision"] not in ("bf16", "fp32"):
-        raise config_io.ConfigError(f"{source}: optim.precision must be 'bf16' or 'fp32'.")
-    if conf["optim"]["update"] not in UPDATES:
-        raise config_io.ConfigError(f"{source}: optim.update must be one of {UPDATES}, got '{conf['optim']['update']}'.")
-    if not 0 <= conf["loss"]["lambda"] <= 1:
-        raise config_io.ConfigError(f"{source}: loss.lambda must lie in [0, 1].")
+    check_values(conf, source)
     return conf
+
+
+def check_values(conf, source):
+    """Type and range of every option the loop divides by, counts with or feeds to the optimiser, named
+    with its key, so that a typo fails before any work instead of as a TypeError (or a silent NaN) later."""
+    number = functools.partial(config_io.check_number, source=source)
+    optim, schedule, loss, data = conf["optim"], conf["schedule"], conf["loss"], conf["data"]
+    choices = {"optim.precision": (optim["precision"], ("bf16", "fp32")), "optim.update": (optim["update"], UPDATES),
+               "optim.decay": (optim["decay"], ("constant", "cosine")),
+               "loss.coarse_loss": (loss["coarse_loss"], ("bce", "focal")),
+               "loss.fine_loss": (loss["fine_loss"], ("linear", "huber", "cauchy"))}
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise config_io.ConfigError(f"{source}: '{key}' must be one of {allowed}, got {value!r}.")
+    number(conf["seed"], "seed", integer=True)
+    for key in ("steps", "batch_size"):
+        number(optim[key], f"optim.{key}", integer=True, minimum=1)
+    number(optim["warmup_steps"], "optim.warmup_steps", integer=True, minimum=0)
+    number(optim["lr"], "optim.lr", minimum=0)
+    number(optim["weight_decay"], "optim.weight_decay", minimum=0)
+    number(optim["grad_clip"], "optim.grad_clip", above=0)
+    number(optim["warmup_start"], "optim.warmup_start", minimum=0, maximum=1)
+    if not isinstance(optim["betas"], list) or len(optim["betas"]) != 2:
+        raise config_io.ConfigError(f"{source}: 'optim.betas' must be two numbers, got {optim['betas']!r}.")
+    for index, beta in enumerate(optim["betas"]):
+        number(beta, f"optim.betas[{index}]", minimum=0, maximum=0.999999)
+    for key in ("checkpoint_every", "log_every"):
+        number(schedule[key], f"schedule.{key}", integer=True, minimum=1)
+    for key in ("eval_every", "bootstrap_every"):
+        number(schedule[key], f"schedule.{key}", integer=True, minimum=0)
+    number(loss["lambda"], "loss.lambda", minimum=0, maximum=1)
+    number(loss["theta"], "loss.theta", above=0)
+    number(loss["fine_scale"], "loss.fine_scale", above=0)
+    if data["image_size"] is not None:
+        if not isinstance(data["image_size"], list) or len(data["image_size"]) != 2:
+            raise config_io.ConfigError(f"{source}: 'data.image_size' must be [width, height], got "
+                                        f"{data['image_size']!r}.")
+        for index, side in enumerate(data["image_size"]):
+            number(side, f"data.image_size[{index}]", integer=True, minimum=8)
+    if data["resize_max"] is not None:
+        number(data["resize_max"], "data.resize_max", integer=True, minimum=8)
+    number(data["num_workers"], "data.num_workers", integer=True, minimum=0)
+    for index, spec in enumerate(data["train"]):
+        if spec["supervision"] not in SUPERVISIONS:
+            raise config_io.ConfigError(f"{source}: 'data.train[{index}].supervision' must be one of {SUPERVISIONS}, "
+                                        f"got {spec['supervision']!r}.")
+        number(spec["weight"], f"data.train[{index}].weight", above=0)
+        number(spec["pose_noise_deg"], f"data.train[{index}].pose_noise_deg", minimum=0)
+        if spec["max_pairs"] is not None:
+            number(spec["max_pairs"], f"data.train[{index}].max_pairs", integer=True, minimum=1)
 
 
 def render_missing_collections(conf):
@@ -347,9 +393,19 @@ def evaluate_checkpoint(conf, checkpoint, step, output):
 
 
 def _read_log(path):
+    """The records of a JSONL log; a torn last line (the process died while writing it) is dropped."""
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    records = []
+    for number, line in enumerate(lines, 1):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as error:
+            if number < len(lines):
+                raise ValueError(f"{path}: line {number} is not a JSON record ({error}).") from error
+            logger.warning("%s: dropped its torn last line (%d characters)", path, len(line))
+    return records
 
 
 def plot_log(output):
@@ -446,6 +502,11 @@ def main(config, resume=False, device=None):
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), conf["optim"]["grad_clip"])
+                if not torch.isfinite(grad_norm):  # the same on every rank: DDP has averaged the gradients
+                    raise FloatingPointError(
+                        f"{output}: step {step + 1} gave a non-finite loss or gradient (loss "
+                        f"{float(loss.detach()):.4g}, gradient norm {float(grad_norm):.4g}); no weight was updated, "
+                        "last.pt holds the last checkpoint. Lower optim.lr or raise optim.warmup_steps, then --resume.")
                 optimizer.step()
                 scheduler.step()
                 record = {"loss": loss.detach(), "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm, **terms}
