@@ -190,3 +190,18 @@ def test_malformed_keypoints_and_models_are_named(indoor_320, tmp_path):
         images.write_bytes(bytes(range(256)) * 8 if damage == "random" else data[:len(data) // 2])
         with pytest.raises(ValueError, match=rf"{damage}: not a readable COLMAP model"):
             read_model(model)
+
+
+def test_a_second_training_into_the_same_folder_is_refused(indoor_320, tmp_path):
+    from scenes_hloc.io import exclusive
+    conf = {"output": str(tmp_path / "run"), "data": {"train": [{"collection": str(indoor_320)}]}}
+    with exclusive([tmp_path / "run" / "last.pt"]):  # as if another process were training there
+        with pytest.raises(TimeoutError, match=r"run/last\.pt is being written by process \d+\."):
+            trainer.main(conf)
+
+
+@pytest.mark.parametrize("key,value", [("ransac_threshold", -1.0), ("min_matches", -5), ("min_inliers", 2.5)])
+def test_bootstrap_thresholds_are_checked(key, value, tmp_path):
+    from scenes_hloc.training import bootstrap
+    with pytest.raises(ConfigError, match=rf"bootstrap conf: '{key}' must be"):
+        bootstrap.main({key: value}, "sift", tmp_path, tmp_path / "pairs.txt", tmp_path / "s.h5")

@@ -59,8 +59,9 @@ def exclusive(paths, timeout=None, poll=1.0):
                 except BlockingIOError:
                     handle.seek(0)
                     holder = handle.read().strip() or "another process"
-                    if timeout is not None and time.monotonic() - start > timeout:
-                        raise TimeoutError(f"{path} is being written by {holder}; gave up after {timeout:.0f} s.")
+                    if timeout is not None and time.monotonic() - start >= timeout:
+                        waited = f"; gave up after {timeout:.0f} s" if timeout else ""
+                        raise TimeoutError(f"{path} is being written by {holder}{waited}.")
                     if not told:
                         logging.getLogger("scenes_hloc").info("Waiting for %s, which %s is writing", path, holder)
                         told = True

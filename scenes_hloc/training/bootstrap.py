@@ -8,6 +8,7 @@ hloc convention) and attributes ``num_matches``, ``num_inliers``, ``accepted``. 
 are stored too, so a resumed run skips them. Under torchrun each rank matches its share of the
 pairs into its own shard file; rank 0 merges the shards.
 """
+import contextlib
 from pathlib import Path
 
 import cv2
@@ -16,6 +17,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import logger
+from ..config import check_number
+from ..io import exclusive
 from ..io.h5 import names_to_pair, open_h5, write_h5
 from ..io.pairs import parse_pairs, unique_unordered
 from ..matching import match_image_pair, read_image
@@ -97,7 +100,19 @@ def main(conf, matcher_conf, image_dir, pairs, output, weights=None, device=None
     conf: a name of ``confs`` or a dict of its keys; matcher_conf: a matcher conf name or dict.
     """
     conf = {**confs["paper"], **(confs[conf] if isinstance(conf, str) else conf)}
+    check_number(conf["ransac_threshold"], "ransac_threshold", "bootstrap conf", above=0)
+    check_number(conf["ransac_confidence"], "ransac_confidence", "bootstrap conf", above=0, maximum=1)
+    for key in ("min_matches", "min_inliers"):
+        check_number(conf[key], key, "bootstrap conf", integer=True, minimum=0)
+    check_number(conf["flush_every"], "flush_every", "bootstrap conf", integer=True, minimum=1)
     output = Path(output)
+    _, _, device = distributed.setup(device)
+    # one writer per supervision file: rank 0 holds the lock, the other ranks wait at its barriers
+    with exclusive([output]) if distributed.is_main() else contextlib.nullcontext():
+        return _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, device)
+
+
+def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, device):
     rank, world_size, device = distributed.setup(device)
     if distributed.is_main():  # shards left by a crashed run, whatever its world size
         _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))

@@ -11,6 +11,7 @@ sees exactly the batches and draws it would have seen; resuming refuses a change
 batches go through the network in train mode without gradients, so only the BatchNorm statistics adapt.
 Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel.
 """
+import contextlib
 import functools
 import json
 import math
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from .. import config as config_io
 from .. import logger
 from ..data.pairs_dataset import SUPERVISIONS, PairDataset
-from ..io import atomic_write
+from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
 from ..losses import aspan_flow, correspondence, epipolar
 from ..models import aspanformer, get_conf, matchformer
@@ -430,6 +431,12 @@ def main(config, resume=False, device=None):
     conf = load_config(config)
     rank, world_size, device = distributed.setup(device)
     output = Path(conf["output"])
+    # one run per output folder: a second one is refused at once, its checkpoints would interleave
+    with exclusive([output / "last.pt"], timeout=0) if distributed.is_main() else contextlib.nullcontext():
+        return _train(conf, output, resume, rank, world_size, device)
+
+
+def _train(conf, output, resume, rank, world_size, device):
     output.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(conf["seed"] + rank)
     network, arch, variant = build_network(conf)
