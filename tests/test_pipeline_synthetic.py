@@ -128,4 +128,4 @@ def test_bootstrap_shards_over_torchrun_ranks(indoor_320, tmp_path):
                    check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
     everything = bootstrap.read_supervision(output, accepted_only=False)
     assert len(everything) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["sharded.h5"]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".lock") == ["sharded.h5"]  # shards merged

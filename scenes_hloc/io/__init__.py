@@ -35,7 +35,7 @@ def atomic_write(path, copy_existing=False):
 
 @contextlib.contextmanager
 def exclusive(paths, timeout=None, poll=1.0):
-    """Hold an exclusive lock on each of ``paths`` (a ``NAME.lock`` file beside it) for the block.
+    """Hold an exclusive lock on each of ``paths`` (a hidden ``.NAME.lock`` file beside it) for the block.
 
     For read-modify-write cycles that span several atomic writes (match_dense): a second process waits, saying
     which file and process it waits for, and sees the first one's results once it gets the lock. ``timeout``
@@ -49,7 +49,7 @@ def exclusive(paths, timeout=None, poll=1.0):
     try:
         for path in sorted({Path(p).resolve() for p in paths}):  # one order for every process: no deadlock
             path.parent.mkdir(parents=True, exist_ok=True)
-            handle = open(path.with_name(path.name + ".lock"), "a+")
+            handle = open(path.with_name(f".{path.name}.lock"), "a+")
             handles.append(handle)
             start, told = time.monotonic(), False
             while True:
