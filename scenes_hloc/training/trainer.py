@@ -473,8 +473,8 @@ def _train(conf, output, resume, rank, world_size, device):
             tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
     autocast = precision_autocast(conf["optim"]["precision"], device)
     statistics_only = conf["optim"]["update"] == "batchnorm"
-    objective = TrainingObjective(network, conf["loss"], autocast)
-    if world_size > 1 and not statistics_only:
+    objective = None if statistics_only else TrainingObjective(network, conf["loss"], autocast)
+    if world_size > 1 and objective is not None:
         objective = DistributedDataParallel(objective, find_unused_parameters=True)
     schedule = conf["schedule"]
     every_bootstrap = schedule["bootstrap_every"]
