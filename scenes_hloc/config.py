@@ -106,10 +106,6 @@ def check_unchanged(previous, current, source, ignore=()):
 def check_number(value, key, source, integer=False, minimum=None, maximum=None, above=None):
     """Raise a ConfigError naming ``source`` and ``key`` unless ``value`` is a finite number (an int with
     ``integer``) with ``minimum <= value <= maximum`` and ``value > above`` where given."""
-    kind = "an integer" if integer else "a finite number"
-    bounds = [f">= {minimum}" if minimum is not None else None, f"> {above}" if above is not None else None,
-              f"<= {maximum}" if maximum is not None else None]
-    expected = " ".join([kind, *(b for b in bounds if b)])
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if (not number or (integer and not isinstance(value, int)) or not math.isfinite(value)
             or (minimum is not None and value < minimum) or (maximum is not None and value > maximum)
@@ -121,7 +117,14 @@ def check_number(value, key, source, integer=False, minimum=None, maximum=None, 
                 hint = " (YAML reads a number like 1e-4 as text: write 1.0e-4)"
             except ValueError:
                 pass
-        raise ConfigError(f"{source}: '{key}' must be {expected}, got {value!r}{hint}.")
+        raise ConfigError(f"{source}: '{key}' must be {_expected(integer, minimum, maximum, above)}, "
+                          f"got {value!r}{hint}.")
+
+
+def _expected(integer, minimum, maximum, above):
+    bounds = [f">= {minimum}" if minimum is not None else None, f"> {above}" if above is not None else None,
+              f"<= {maximum}" if maximum is not None else None]
+    return " ".join(["an integer" if integer else "a finite number", *(b for b in bounds if b)])
 
 
 def number_argument(integer=False, minimum=None, above=None):
@@ -133,9 +136,8 @@ def number_argument(integer=False, minimum=None, above=None):
         try:
             value = int(text) if integer else float(text)
             check_number(value, "value", "option", integer=integer, minimum=minimum, above=above)
-        except (ValueError, ConfigError) as error:
-            expected = str(error).split("must be ")[-1].split(", got")[0] if isinstance(error, ConfigError) else \
-                ("an integer" if integer else "a number")
-            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from error
+        except ValueError as error:  # ConfigError included
+            raise argparse.ArgumentTypeError(f"expected {_expected(integer, minimum, None, above)}, "
+                                             f"got {text!r}") from error
         return value
     return parse

@@ -43,8 +43,9 @@ def exclusive(paths, timeout=None, poll=1.0):
     that a killed process left beside a locked path are removed.
     """
     import fcntl
-    import logging
     import time
+
+    from .. import logger  # the package's logger, defined before any submodule is imported
     handles = []
     try:
         for path in sorted({Path(p).resolve() for p in paths}):  # one order for every process: no deadlock
@@ -63,7 +64,7 @@ def exclusive(paths, timeout=None, poll=1.0):
                         waited = f"; gave up after {timeout:.0f} s" if timeout else ""
                         raise TimeoutError(f"{path} is being written by {holder}{waited}.")
                     if not told:
-                        logging.getLogger("scenes_hloc").info("Waiting for %s, which %s is writing", path, holder)
+                        logger.info("Waiting for %s, which %s is writing", path, holder)
                         told = True
                     time.sleep(poll)
             handle.seek(0)

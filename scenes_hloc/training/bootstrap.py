@@ -106,14 +106,13 @@ def main(conf, matcher_conf, image_dir, pairs, output, weights=None, device=None
         check_number(conf[key], key, "bootstrap conf", integer=True, minimum=0)
     check_number(conf["flush_every"], "flush_every", "bootstrap conf", integer=True, minimum=1)
     output = Path(output)
-    _, _, device = distributed.setup(device)
+    rank, world_size, device = distributed.setup(device)
     # one writer per supervision file: rank 0 holds the lock, the other ranks wait at its barriers
     with exclusive([output]) if distributed.is_main() else contextlib.nullcontext():
-        return _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, device)
+        return _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, rank, world_size, device)
 
 
-def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, device):
-    rank, world_size, device = distributed.setup(device)
+def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, rank, world_size, device):
     if distributed.is_main():  # shards left by a crashed run, whatever its world size
         _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))
     distributed.barrier()
