@@ -65,6 +65,26 @@ def _demo(args):
     demo.main(args.output, rows=rows, overrides=overrides)
 
 
+def _adapt(args):
+    from .pipelines import adapt
+    options = {
+        "base": {"conf": args.base, "weights": args.weights and str(args.weights)},
+        "teacher": {"conf": args.teacher, "weights": args.teacher_weights and str(args.teacher_weights),
+                    "long_side": args.teacher_long_side},
+        "pairs": {"retrieval": args.retrieval, "num_matched": args.num_matched, "min_score": args.min_score,
+                  "sequential": args.sequential},
+        "holdout": args.holdout, "rounds": args.rounds, "bn_only": args.bn_only,
+        "bootstrap": {"min_matches": args.min_matches, "min_inliers": args.min_inliers},
+        "train": {"steps": args.steps, "lr": args.lr, "long_side": args.long_side, "batchnorm": args.batchnorm,
+                  "seed": args.seed},
+    }
+    conf = {section: ({k: v for k, v in values.items() if v is not None} if isinstance(values, dict) else values)
+            for section, values in options.items() if values is not None}
+    adapted = adapt.main({k: v for k, v in conf.items() if v != {}}, args.images, args.output, pairs=args.pairs,
+                         model=args.model, eval_model=args.eval_model, eval_pairs=args.eval_pairs, device=args.device)
+    print(f"Adapted model: scenes-hloc evaluate --conf {adapted['conf']} --weights {adapted['weights']} ...")
+
+
 def _prepare_euroc(args):
     from .data import euroc
     output = euroc.main(args.root, args.output, args.test_sequences, args.train_sequences, args.image_size,
@@ -208,6 +228,56 @@ def build_parser():
     demo.add_argument("--split", choices=["test", "val"],
                       help="score on the test pairs (default) or on the validation trajectory (to choose settings)")
     demo.set_defaults(run=_demo)
+
+    from .pipelines.adapt import confs as adapt_confs
+    defaults = adapt_confs["default"]
+    adapt = commands.add_parser(
+        "adapt", help="adapt a matcher to your own images (no poses, no depth needed) in one command",
+        description="Pairs by retrieval, F per pair from a teacher's matches (the base itself by default: SCENES "
+                    "bootstrapping) or from a COLMAP model's poses, SCENES fine-tuning with a guard on held-out "
+                    "pairs (the base is kept when no checkpoint beats it), a BatchNorm-only control, and a report. "
+                    "Rerun the same command to resume.")
+    adapt.add_argument("--images", type=Path, required=True, help="folder of the images to adapt to")
+    adapt.add_argument("--output", type=Path, required=True, help="output folder (model.pt, adapted.json, report.md)")
+    adapt.add_argument("--base", choices=sorted(confs), help=f"matcher conf to adapt (default {defaults['base']['conf']})")
+    adapt.add_argument("--weights", type=Path, help="its checkpoint (default: the conf's own)")
+    adapt.add_argument("--teacher", choices=sorted(confs),
+                       help="matcher whose matches give F (default: the base itself, as in the paper)")
+    adapt.add_argument("--teacher-weights", type=Path, help="the teacher's checkpoint (default: its conf's own)")
+    adapt.add_argument("--teacher-long-side", type=number_argument(integer=True, minimum=64),
+                       help=f"long side the teacher matches at (default {defaults['teacher']['long_side']})")
+    adapt.add_argument("--model", type=Path, help="COLMAP model of the images: F from its poses (weak supervision)")
+    adapt.add_argument("--pairs", type=Path, help="hloc pairs file to train on instead of retrieval")
+    adapt.add_argument("--retrieval", choices=sorted(extract_global.confs),
+                       help=f"global descriptor (default {defaults['pairs']['retrieval']})")
+    adapt.add_argument("--num-matched", type=number_argument(integer=True, minimum=0),
+                       help=f"retrieved neighbours per image (default {defaults['pairs']['num_matched']}; 0: none)")
+    adapt.add_argument("--min-score", type=number_argument(), help="retrieval similarity floor "
+                       f"(default {defaults['pairs']['min_score']})")
+    adapt.add_argument("--sequential", type=number_argument(integer=True, minimum=0),
+                       help="also pair each image with its next N in name order (video-like folders)")
+    adapt.add_argument("--holdout", type=number_argument(above=0, maximum=0.5),
+                       help=f"share of the images held out for the guard and the report (default {defaults['holdout']})")
+    adapt.add_argument("--rounds", type=number_argument(integer=True, minimum=1),
+                       help="bootstrapping rounds: F re-estimated by the student at each (default 1)")
+    adapt.add_argument("--min-matches", type=number_argument(integer=True, minimum=0),
+                       help=f"teacher matches a pair needs (default {defaults['bootstrap']['min_matches']})")
+    adapt.add_argument("--min-inliers", type=number_argument(integer=True, minimum=0),
+                       help=f"teacher RANSAC inliers a pair needs (default {defaults['bootstrap']['min_inliers']})")
+    adapt.add_argument("--steps", type=number_argument(integer=True, minimum=1),
+                       help=f"fine-tuning steps (default {defaults['train']['steps']})")
+    adapt.add_argument("--lr", type=number_argument(minimum=0), help=f"learning rate (default {defaults['train']['lr']})")
+    adapt.add_argument("--long-side", type=number_argument(integer=True, minimum=64),
+                       help=f"training input long side (default {defaults['train']['long_side']})")
+    adapt.add_argument("--batchnorm", choices=["frozen", "train"],
+                       help=f"BatchNorm statistics while training weights (default {defaults['train']['batchnorm']})")
+    adapt.add_argument("--bn-only", action="store_true",
+                       help="only re-estimate BatchNorm statistics on the images (no weight update)")
+    adapt.add_argument("--eval-model", type=Path, help="COLMAP model with poses for the report's pose benchmark")
+    adapt.add_argument("--eval-pairs", type=Path, help="its pairs file (with --eval-model)")
+    adapt.add_argument("--seed", type=int, help="training seed (default 0)")
+    adapt.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    adapt.set_defaults(run=_adapt)
 
     from .data import euroc, san_francisco
     prep = commands.add_parser(

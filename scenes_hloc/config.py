@@ -127,7 +127,7 @@ def _expected(integer, minimum, maximum, above):
     return " ".join(["an integer" if integer else "a finite number", *(b for b in bounds if b)])
 
 
-def number_argument(integer=False, minimum=None, above=None):
+def number_argument(integer=False, minimum=None, above=None, maximum=None):
     """An argparse ``type`` that reads a number and checks it like ``check_number`` (argparse then names the
     option in its one-line error)."""
     import argparse
@@ -135,9 +135,9 @@ def number_argument(integer=False, minimum=None, above=None):
     def parse(text):
         try:
             value = int(text) if integer else float(text)
-            check_number(value, "value", "option", integer=integer, minimum=minimum, above=above)
+            check_number(value, "value", "option", integer=integer, minimum=minimum, maximum=maximum, above=above)
         except ValueError as error:  # ConfigError included
-            raise argparse.ArgumentTypeError(f"expected {_expected(integer, minimum, None, above)}, "
+            raise argparse.ArgumentTypeError(f"expected {_expected(integer, minimum, maximum, above)}, "
                                              f"got {text!r}") from error
         return value
     return parse

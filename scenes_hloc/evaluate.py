@@ -7,6 +7,9 @@ outdoor). A pair with too few matches or a failed estimate has an infinite pose 
 counted in every statistic, never dropped. Precision is averaged over all pairs, a pair without matches
 counting as 0 (the official protocol: LoFTR's ``epidist_prec``, the SCENES test script);
 ``precision_matched`` averages over the pairs that have matches only.
+
+Without ground truth, ``agreement`` scores a matcher against reference fundamental matrices (a teacher's, from
+``training.bootstrap``): per pair, the matches within ``threshold`` px of both epipolar lines are its inliers.
 """
 import json
 import math
@@ -18,8 +21,8 @@ from tqdm import tqdm
 
 from . import logger
 from .config import check_number
-from .geometry import (essential_from_pose, estimate_relative_pose, pose_auc, pose_error, relative_pose,
-                       symmetric_epipolar_distance)
+from .geometry import (epipolar_line_distance, essential_from_pose, estimate_relative_pose, pose_auc, pose_error,
+                       relative_pose, symmetric_epipolar_distance)
 from .io import atomic_write
 from .io.colmap import posed_images, read_model, undistort_keypoints
 from .io.h5 import find_pair, open_h5, read_matched_keypoints
@@ -204,4 +207,57 @@ def main(image_dir, model, pairs, features=None, matches=None, conf=None, weight
         with atomic_write(output) as tmp:
             tmp.write_text(json.dumps(results, indent=1))
         logger.info("Wrote %s", output)
+    return results
+
+
+AGREEMENT_KEYS = ("n_pairs", "agreement", "inliers", "inlier_ratio", "matches", "median_error_px")
+
+
+def epipolar_errors(kpts0, kpts1, F):
+    """Per match [M], the larger of its two point-to-epipolar-line distances (px) under F (x1ᵀ F x0 = 0)."""
+    F = torch.as_tensor(F, dtype=torch.float64)
+    kpts0, kpts1 = (torch.as_tensor(k, dtype=torch.float64).reshape(-1, 2) for k in (kpts0, kpts1))
+    return torch.maximum(epipolar_line_distance(kpts0, kpts1, F), epipolar_line_distance(kpts1, kpts0, F.T)).numpy()
+
+
+def agreement_row(kpts0, kpts1, F, threshold, min_inliers):
+    errors = epipolar_errors(kpts0, kpts1, F)
+    inliers = int((errors <= threshold).sum())
+    return {"matches": len(errors), "inliers": inliers, "inlier_ratio": inliers / len(errors) if len(errors) else 0.0,
+            "agreed": inliers >= min_inliers, "median_error_px": float(np.median(errors)) if len(errors) else None}
+
+
+def summarize_agreement(rows):
+    """Means over pairs; ``agreement`` is the share (%) of pairs with at least ``min_inliers`` inliers."""
+    mean = (lambda key: float(np.mean([r[key] for r in rows])) if rows else 0.0)
+    errors = [r["median_error_px"] for r in rows if r["median_error_px"] is not None]
+    return {"n_pairs": len(rows), "agreement": 100 * mean("agreed"), "inliers": mean("inliers"),
+            "inlier_ratio": 100 * mean("inlier_ratio"), "matches": mean("matches"),
+            "median_error_px": float(np.median(errors)) if errors else None}
+
+
+def agreement(image_dir, fundamentals, conf, weights=None, threshold=1.0, min_inliers=20, output=None, device=None):
+    """How well a matcher's matches agree with reference F's: {AGREEMENT_KEYS..., "pairs": rows}.
+
+    fundamentals: {(name0, name1): F [3, 3]} in original-image pixels (``bootstrap.read_supervision``);
+    threshold: inlier distance (px) to both epipolar lines. Also written as JSON to ``output``.
+    """
+    if not fundamentals:
+        raise ValueError("agreement needs at least one pair with a reference fundamental matrix.")
+    check_number(threshold, "threshold", "agreement", above=0)
+    conf = get_conf(conf, weights=weights)
+    absent = sorted({n for pair in fundamentals for n in pair if not (Path(image_dir) / n).exists()})
+    if absent:
+        raise FileNotFoundError(f"Images missing from {image_dir}: {absent[:5]}")
+    matcher = load_model(conf["model"], device)
+    grayscale = conf["preprocessing"].get("grayscale", True)
+    rows = []
+    for (name0, name1), F in tqdm(sorted(fundamentals.items()), desc="agreement", unit="pair"):
+        image0, image1 = (read_image(Path(image_dir) / name, grayscale) for name in (name0, name1))
+        kpts0, kpts1, _ = match_image_pair(matcher, image0, image1, conf["preprocessing"])
+        rows.append({"pair": f"{name0} {name1}", **agreement_row(kpts0, kpts1, F, threshold, min_inliers)})
+    results = {**summarize_agreement(rows), "pairs": rows}
+    if output is not None:
+        with atomic_write(output) as tmp:
+            tmp.write_text(json.dumps(results, indent=1))
     return results

@@ -39,6 +39,13 @@ def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
     # rows already scored in this folder are read back, not recomputed
     (tmp_path / "eval" / "sift.json").write_text(json.dumps({**saved["rows"]["sift"], "auc@10": -1.0}))
     assert demo.main(tmp_path, rows=("sift",), overrides={**SMALL, "report": False})["rows"]["sift"]["auc@10"] == -1.0
+    # a finished fine-tuned row is not re-entered, so a moved folder still reads back (its runs' configs hold
+    # the old paths, which a resumed training would refuse)
+    moved = tmp_path.parent / f"{tmp_path.name}-moved"
+    tmp_path.rename(moved)
+    again = demo.main(moved, rows=("scenes_pose",), overrides={**SMALL, "report": False})
+    assert again["rows"]["scenes_pose"] == saved["rows"]["scenes_pose"]
+    moved.rename(tmp_path)
 
     # the same folder with another setting is refused before any work, naming what changed
     with pytest.raises(ConfigError, match=r"demo-config\.json.*lr: 3e-05 -> 0\.0001"):

@@ -106,6 +106,36 @@ def test_batchnorm_only_control_moves_statistics_not_weights(indoor_320, tmp_pat
     assert len(train) == 2 and all("loss" not in r and "matches" in r for r in train)
 
 
+def test_frozen_batchnorm_trains_weights_and_keeps_the_statistics(indoor_320, tmp_path):
+    final = trainer.main(_config(indoor_320, tmp_path / "frozen", steps=2, optim={"batchnorm": "frozen"}))
+    torch.manual_seed(0)
+    reference = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))[0].state_dict()
+    trained, _ = read_checkpoint(final)
+    statistics = [k for k in reference if k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert statistics and all(torch.equal(trained[k], reference[k]) for k in statistics)
+    assert any(not torch.equal(trained[k], reference[k]) for k in reference if k.endswith("weight"))
+
+
+def test_keep_best_scores_the_start_and_keeps_the_best_checkpoint(indoor_320, tmp_path):
+    """Agreement with reference F's (here from the poses) at step 0 and at every evaluation; best.pt is the
+    checkpoint of the highest score, the starting weights included."""
+    from scenes_hloc.pipelines.adapt import pose_supervision
+    reference = pose_supervision(indoor_320 / "sparse", indoor_320 / "pairs-test.txt", tmp_path / "reference.h5")
+    output = tmp_path / "run"
+    trainer.main(_config(indoor_320, output, steps=2, data={"eval": {
+        "collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(reference), "max_pairs": 2,
+        "threshold": 2.0}}, schedule={"eval_every": 1, "keep_best": "inliers"}))
+    evals = {r["step"]: r["inliers"] for r in _log(output) if r["kind"] == "eval"}
+    assert sorted(evals) == [0, 1, 2]
+    best_step, best_score = trainer.best_evaluation(output, "inliers")
+    assert best_score == max(evals.values()) and evals[best_step] == best_score
+    assert read_checkpoint(output / "best.pt")[1]["meta"]["step"] == best_step
+    with pytest.raises(ConfigError, match=r"'schedule\.keep_best' must be one of .*'inliers'.* got 'auc@10'"):
+        trainer.load_config(_config(indoor_320, output, data={"eval": {
+            "collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(reference)}},
+            schedule={"keep_best": "auc@10"}))
+
+
 def test_depth_batch_without_ground_truth_cells_trains(indoor_320):
     """Depth samples with no valid correspondence (empty depth here) leave the ground-truth pads empty."""
     torch.manual_seed(0)

@@ -260,12 +260,18 @@ def main(output=None, rows=ROWS, overrides=None):
                                                   image_size=settings["eval_size"]),
         **{f"scenes_pose_{name}": (lambda name=name: ablation(name)) for name in ABLATIONS},
     }
+    def finished(row):
+        """The final weights of a fine-tuned row already scored in this folder (None if it is not), so that a
+        rerun, or a moved folder, does not re-enter its training."""
+        final = output / "runs" / row / "model.pt"
+        return final if (output / "eval" / f"{row}.json").exists() and final.exists() else None
+
     results, weights = {}, {}
     for row in (r for r in ROWS + OPTIONAL_ROWS if r in rows):  # the table's order, whatever the request's
         if row == "sift":
             results[row] = run_eval("sift")
             continue
-        weights[row] = weights_of[row]()
+        weights[row] = (row != "base" and finished(row)) or weights_of[row]()
         results[row] = run_eval(row, weights[row])
 
     row_gains = gains(results)

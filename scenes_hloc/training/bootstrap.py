@@ -65,7 +65,9 @@ def _done_pairs(path):
         return {f"{k0}/{k1}" for k0 in hfile for k1 in hfile[k0]}
 
 
-def _flush(path, results):
+def write_supervision(path, results):
+    """Add (or replace) pairs in a supervision h5: results {(name0, name1): (F or None, num_matches, num_inliers,
+    accepted)}, emptied once written."""
     with write_h5(path) as hfile:
         for (name0, name1), (F, num_matches, num_inliers, accepted) in results.items():
             key = names_to_pair(name0, name1)
@@ -133,9 +135,9 @@ def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, rank, worl
         accepted += ok
         results[(name0, name1)] = (F, len(kpts0), num_inliers, ok)
         if len(results) >= conf["flush_every"]:
-            _flush(shard, results)
+            write_supervision(shard, results)
     if results:
-        _flush(shard, results)
+        write_supervision(shard, results)
     distributed.barrier()
     if distributed.is_main():
         _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))

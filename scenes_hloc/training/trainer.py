@@ -8,7 +8,11 @@ on-line cells) of F-supervised ones. Batches are a
 pure function of (seed, step, rank), and every rank's generator states are checkpointed, so a resumed run
 sees exactly the batches and draws it would have seen; resuming refuses a changed configuration.
 ``optim.update: batchnorm`` is the control that separates the losses from their side effects: the same
-batches go through the network in train mode without gradients, so only the BatchNorm statistics adapt.
+batches go through the network in train mode without gradients, so only the BatchNorm statistics adapt;
+``optim.batchnorm: frozen`` is its converse, weights trained with the base's BatchNorm statistics kept.
+With ``data.eval`` checkpoints are scored on held-out pairs, against their poses or, without any, against
+reference F's (a teacher's); ``schedule.keep_best`` keeps the best of them in ``best.pt``, the starting
+weights (scored at step 0) included, so a run that never beats its start says so.
 Under ``torchrun --nproc_per_node K`` the same command trains with DistributedDataParallel.
 """
 import contextlib
@@ -61,8 +65,10 @@ defaults = {
         "grad_clip": 0.5, "batch_size": 2, "steps": 1000,
         "precision": "bf16",  # 'bf16' autocast (AMX / AVX-512 CPUs, GPUs; fp32 where bf16 is not native) or 'fp32'
         "update": "weights",  # 'weights' (train) or 'batchnorm' (statistics only: no loss, no weight update)
+        "batchnorm": "train",  # BatchNorm statistics while training weights: 'train' (re-estimated) or 'frozen'
     },
-    "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0},
+    # keep_best: None, or the evaluation key (e.g. 'auc@10', 'inliers') whose best checkpoint becomes best.pt
+    "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0, "keep_best": None},
     "bootstrap": dict(bootstrap.confs["paper"]),
 }
 
@@ -78,7 +84,11 @@ DATASET_DEFAULTS = {
 }
 UPDATES = ("weights", "batchnorm")
 EVAL_DEFAULTS = {"collection": None, "render": None, "images": "images", "model": "sparse", "pairs": "pairs-test.txt",
-                 "max_pairs": 50, "epi_threshold": 5e-4}
+                 "max_pairs": 50, "epi_threshold": 5e-4,
+                 # 'pose': relative-pose benchmark on the model's poses; 'bootstrap': agreement with the F's of
+                 # the supervision h5 ``bootstrap`` (inliers within ``threshold`` px, pairs with >= min_inliers)
+                 "supervision": "pose", "bootstrap": None, "threshold": 1.0, "min_inliers": 20}
+EVAL_SUPERVISIONS = ("pose", "bootstrap")
 
 
 def load_config(config):
@@ -101,6 +111,7 @@ def check_values(conf, source):
     optim, schedule, loss, data = conf["optim"], conf["schedule"], conf["loss"], conf["data"]
     choices = {"optim.precision": (optim["precision"], ("bf16", "fp32")), "optim.update": (optim["update"], UPDATES),
                "optim.decay": (optim["decay"], ("constant", "cosine")),
+               "optim.batchnorm": (optim["batchnorm"], ("train", "frozen")),
                "loss.coarse_loss": (loss["coarse_loss"], ("bce", "focal")),
                "loss.fine_loss": (loss["fine_loss"], ("linear", "huber", "cauchy"))}
     for key, (value, allowed) in choices.items():
@@ -142,6 +153,27 @@ def check_values(conf, source):
         number(spec["pose_noise_deg"], f"data.train[{index}].pose_noise_deg", minimum=0)
         if spec["max_pairs"] is not None:
             number(spec["max_pairs"], f"data.train[{index}].max_pairs", integer=True, minimum=1)
+    check_evaluation(data["eval"], schedule["keep_best"], source)
+
+
+def check_evaluation(spec, keep_best, source):
+    from ..evaluate import AGREEMENT_KEYS, SUMMARY_KEYS
+    if spec is not None:
+        if spec["supervision"] not in EVAL_SUPERVISIONS:
+            raise config_io.ConfigError(f"{source}: 'data.eval.supervision' must be one of {EVAL_SUPERVISIONS}, got "
+                                        f"{spec['supervision']!r}.")
+        if spec["supervision"] == "bootstrap" and spec["bootstrap"] is None:
+            raise config_io.ConfigError(f"{source}: 'data.eval.supervision: bootstrap' needs 'data.eval.bootstrap', "
+                                        "the supervision h5 of the held-out pairs.")
+        config_io.check_number(spec["threshold"], "data.eval.threshold", source, above=0)
+    if keep_best is None:
+        return
+    if spec is None:
+        raise config_io.ConfigError(f"{source}: 'schedule.keep_best' needs 'data.eval' (the pairs it is scored on).")
+    keys = [k for k in (SUMMARY_KEYS if spec["supervision"] == "pose" else AGREEMENT_KEYS) if k != "n_pairs"]
+    if keep_best not in keys:
+        raise config_io.ConfigError(f"{source}: 'schedule.keep_best' must be one of {keys} for "
+                                    f"'{spec['supervision']}' evaluation, got {keep_best!r}.")
 
 
 def render_missing_collections(conf):
@@ -381,16 +413,32 @@ def check_resumable(output, conf):
 
 
 def evaluate_checkpoint(conf, checkpoint, step, output):
-    """Relative-pose benchmark of a checkpoint on the eval split (subset of ``max_pairs`` pairs)."""
+    """Score a checkpoint on the eval pairs (the first ``max_pairs``): the relative-pose benchmark, or the
+    agreement of its matches with the reference F's (``supervision: bootstrap``)."""
     from .. import evaluate
     spec = conf["data"]["eval"]
     root = Path(spec["collection"])
     pairs_file = output / "eval-pairs.txt"
     if not pairs_file.exists():
         write_pairs(pairs_file, parse_pairs(root / spec["pairs"])[:spec["max_pairs"]])
+    scores = output / "eval" / f"step{step:06d}.json"
+    if spec["supervision"] == "bootstrap":
+        reference = bootstrap.read_supervision(root / spec["bootstrap"])
+        fundamentals = {pair: reference[pair] for pair in parse_pairs(pairs_file) if pair in reference}
+        return evaluate.agreement(root / spec["images"], fundamentals, conf["model"]["conf"], weights=checkpoint,
+                                  threshold=spec["threshold"], min_inliers=spec["min_inliers"], output=scores)
     return evaluate.main(root / spec["images"], root / spec["model"], pairs_file, conf=conf["model"]["conf"],
-                         weights=checkpoint, epi_threshold=spec["epi_threshold"],
-                         output=output / "eval" / f"step{step:06d}.json")
+                         weights=checkpoint, epi_threshold=spec["epi_threshold"], output=scores)
+
+
+def best_evaluation(output, key):
+    """(step, score) of the checkpoint in ``output``/best.pt as the log scored it, or None."""
+    best = output / "best.pt"
+    if not best.exists():
+        return None
+    step = read_checkpoint(best)[1]["meta"]["step"]
+    scored = [r for r in _read_log(output / "log.jsonl") if r["kind"] == "eval" and r["step"] == step]
+    return (step, scored[-1][key]) if scored else None
 
 
 def _read_log(path):
@@ -420,9 +468,10 @@ def plot_log(output):
                     {k: ([r["step"] for r in train], [r.get(k, math.nan) for r in train]) for k in keys},
                     title="training losses", log_y=True)
     evals = [r for r in records if r["kind"] == "eval"]
+    shown = [k for k in ("auc@5", "auc@10", "auc@20", "precision", "agreement", "inlier_ratio") if k in evals[-1]] \
+        if evals else []
     if evals:
-        plot_curves(output / "curves-eval.png",
-                    {k: ([r["step"] for r in evals], [r[k] for r in evals]) for k in ("auc@5", "auc@10", "auc@20", "precision")},
+        plot_curves(output / "curves-eval.png", {k: ([r["step"] for r in evals], [r[k] for r in evals]) for k in shown},
                     title="evaluation (%)")
 
 
@@ -443,6 +492,8 @@ def _train(conf, output, resume, rank, world_size, device):
     check_input_size(conf, network)
     identity = (arch, variant)
     network.to(device).train()
+    if conf["optim"]["batchnorm"] == "frozen" and conf["optim"]["update"] == "weights":
+        freeze_batchnorm(network)
     optimizer = torch.optim.AdamW(network.parameters(), lr=conf["optim"]["lr"], betas=tuple(conf["optim"]["betas"]),
                                   weight_decay=conf["optim"]["weight_decay"])
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(conf))
@@ -479,6 +530,8 @@ def _train(conf, output, resume, rank, world_size, device):
     schedule = conf["schedule"]
     every_bootstrap = schedule["bootstrap_every"]
     step = start
+    if schedule["keep_best"] is not None and start == 0:  # the starting weights are the first candidate
+        _checkpoint(conf, network, identity, optimizer, scheduler, 0, output, world_size, device, evaluate=True)
     while step < steps:
         # iterative bootstrapping: from each boundary on, F comes from the checkpoint of that boundary (the
         # file names follow from the step, so a resumed run finds, or completes, the round it was in)
@@ -540,6 +593,14 @@ def _train(conf, output, resume, rank, world_size, device):
     return final
 
 
+def freeze_batchnorm(network):
+    """BatchNorm layers in eval mode: they normalise with their running statistics and leave them as they are
+    (their affine weights still train)."""
+    for module in network.modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+            module.eval()
+
+
 def parameters_in_sync(network, world_size):
     """True when every rank holds the same parameters (max over ranks of |checksum - rank 0's|)."""
     if world_size == 1:
@@ -568,6 +629,13 @@ def _checkpoint(conf, network, identity, optimizer, scheduler, step, output, wor
             results = evaluate_checkpoint(conf, output / "last.pt", step, output)
             log.write(json.dumps({"kind": "eval", "step": step, **{k: v for k, v in results.items() if k != "pairs"}})
                       + "\n")
+    key = conf["schedule"]["keep_best"]
+    if evaluate and key is not None:
+        # the log holds the score before best.pt changes, so a crash between the two keeps them consistent
+        best = best_evaluation(output, key)
+        if best is None or results[key] > best[1]:
+            write_checkpoint(output / "best.pt", _weights_payload(network, identity, conf, step))
+            logger.info("Best checkpoint so far: step %d (%s %.3g)", step, key, results[key])
     plot_log(output)
 
 

@@ -1,0 +1,442 @@
+"""``scenes-hloc adapt``: adapt a matcher to a folder of images in one command (SCENES bootstrapping).
+
+1. pairs: global-descriptor retrieval (``gradient_gem``; NetVLAD with its weights) top-k above a similarity
+   floor, plus sequential neighbours for video-like folders, or a given pairs file. The last ``holdout``
+   share of the images (in name order: a block of a sequence) is held out: pairs are made within the
+   training images and within the held-out ones, never across.
+2. supervision: F per pair by RANSAC on a teacher's matches: the base itself (the paper's bootstrapping)
+   or any registry matcher (a stronger teacher: beyond the paper); with a COLMAP model, F from its poses
+   (weak supervision). Held-out pairs get F the same way: the reference of the guard.
+3. fine-tuning: the SCENES losses from the base; the student is scored on the held-out pairs against their
+   F (inliers per pair) at the start and every ``eval_every`` steps, and the best checkpoint is kept, the
+   base included: when no checkpoint beats the base, the output is the base and says so.
+4. the control: the same steps with BatchNorm statistics re-estimated and no weight update (``--bn-only``
+   makes that the output: a cheap adaptation in its own right, kept only where it beats the base too).
+5. ``OUTPUT/model.pt``, ``OUTPUT/adapted.json`` (``{"conf", "weights", ...}``: ``scenes-hloc evaluate --conf
+   CONF --weights OUTPUT/model.pt`` and ``match_dense`` use it as it is) and ``report.md`` with its PNGs:
+   the held-out measures that need no ground truth (agreement with the held-out F, a pycolmap
+   reconstruction of the held-out images) and, with ``eval_model`` / ``eval_pairs``, the relative-pose
+   benchmark, each for the base, the BatchNorm-only control and the adapted model.
+
+Every step resumes: rerunning the same command after a kill continues where it stopped; another configuration
+into an existing output folder is refused, naming what changed. Under ``torchrun --nproc_per_node K`` the
+supervision is sharded over the ranks and the fine-tuning runs with DistributedDataParallel, as in
+``bootstrap`` and ``finetune``; rank 0 makes the pairs and the report. Thresholds in pixels are given for a long
+side of 640 and scaled to the images' median long side.
+"""
+import contextlib
+import copy
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import config as config_io
+from .. import evaluate, extract_global, logger, match_dense, pairs_from_retrieval, reconstruction
+from ..data.depth import relative_transform
+from ..geometry import fundamental_from_pose
+from ..io import atomic_write, exclusive
+from ..io.colmap import posed_images, read_model
+from ..io.pairs import parse_pairs, unique_unordered, write_pairs
+from ..matching import match_image_pair, read_image
+from ..models import get_conf, load_model
+from ..models.checkpoint import read_checkpoint
+from ..training import bootstrap, distributed, trainer
+from ..viz import plot_matches
+
+REFERENCE_LONG_SIDE = 640  # the pixel thresholds below are for this long side
+MIN_IMAGES = 8
+MIN_TRAIN_PAIRS = 4  # supervised training pairs below which there is nothing to learn from
+MIN_HOLDOUT_PAIRS = 2  # supervised held-out pairs the guard needs
+
+confs = {
+    "default": {
+        "base": {"conf": "scenes_base", "weights": None},  # weights None: the conf's own
+        # conf None: the base (bootstrapping); every teacher matches at this long side (the paper's run size)
+        "teacher": {"conf": None, "weights": None, "long_side": 640},
+        "pairs": {"retrieval": "gradient_gem", "num_matched": 5, "min_score": 0.24, "sequential": 0},
+        "holdout": 0.2,
+        "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 2.0},  # px at a long side of 640
+        "rounds": 1,  # > 1: iterative bootstrapping, F re-estimated by the student at each round
+        "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": 3e-5, "lambda": 0.5,
+                  "batchnorm": "frozen", "eval_every": 100, "seed": 0},
+        "guard": {"threshold": 2.0, "max_pairs": 8},  # px at a long side of 640; held-out pairs scored
+        "bn_only": False,
+    },
+}
+ROWS = ("base", "bn_only", "adapted")
+
+
+def list_collection(image_dir):
+    """Sorted image names and their median long side (px)."""
+    names = extract_global.list_images(image_dir)
+    if len(names) < MIN_IMAGES:
+        raise ValueError(f"{image_dir} holds {len(names)} images; adapting needs at least {MIN_IMAGES} "
+                         "that show the same places from several views.")
+    sides = [max(read_image(Path(image_dir) / name, grayscale=True).shape) for name in names[:: max(1, len(names) // 20)]]
+    return names, float(np.median(sides))
+
+
+def split_names(names, holdout):
+    """(training names, held-out names): the held-out block is the last ``holdout`` share in name order."""
+    count = max(3, int(round(holdout * len(names))))
+    return names[:-count], names[-count:]
+
+
+def sequential_pairs(names, window):
+    return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, min(i + 1 + window, len(names)))]
+
+
+def build_pairs(conf, image_dir, subsets, output, pairs_file=None, device=None):
+    """{subset: pairs file} with the pairs of each subset of names (retrieval + sequential, or a given file)."""
+    files = {}
+    if pairs_file is not None:
+        given = unique_unordered(parse_pairs(pairs_file))
+        for subset, names in subsets.items():
+            members = set(names)
+            files[subset] = write_pairs(output / f"pairs-{subset}.txt",
+                                        [p for p in given if p[0] in members and p[1] in members])
+        return files
+    options = conf["pairs"]
+    descriptors = None
+    if options["num_matched"]:
+        retrieval = extract_global.confs[options["retrieval"]]
+        descriptors = extract_global.main(retrieval, image_dir, output, device=device)
+    for subset, names in subsets.items():
+        pairs = []
+        if descriptors is not None:
+            retrieved = output / f"pairs-{subset}-retrieval.txt"
+            pairs_from_retrieval.main(descriptors, retrieved, options["num_matched"], query_list=names, db_list=names,
+                                      min_score=options["min_score"])
+            pairs += parse_pairs(retrieved)
+        pairs += sequential_pairs(names, options["sequential"])
+        files[subset] = write_pairs(output / f"pairs-{subset}.txt", unique_unordered(pairs))
+    return files
+
+
+def pose_supervision(model, pairs, output):
+    """The supervision h5 of ``pairs`` with F from the COLMAP model's poses (pairs of unposed images skipped)."""
+    images = posed_images(read_model(model), model)
+    results = {}
+    for name0, name1 in parse_pairs(pairs):
+        if name0 in images and name1 in images:
+            T = relative_transform(images[name0], images[name1])
+            F = fundamental_from_pose(*(torch.from_numpy(x) for x in (images[name0]["K"], images[name1]["K"],
+                                                                       T[:3, :3], T[:3, 3]))).numpy()
+            results[(name0, name1)] = (F / np.linalg.norm(F), 0, 0, True)
+    with atomic_write(output) as tmp:
+        bootstrap.write_supervision(tmp, results)
+    return output
+
+
+def teacher_matcher(teacher):
+    """The teacher's registry conf at the teacher's long side."""
+    matcher = get_conf(teacher["conf"], weights=teacher["weights"])
+    matcher["preprocessing"]["resize_max"] = teacher["long_side"]
+    if "min_long_side" in matcher["model"]:  # the learned models upsample small images to their run size
+        matcher["model"]["min_long_side"] = teacher["long_side"]
+    return matcher
+
+
+def supervise(conf, image_dir, pairs, output, teacher, model=None, device=None):
+    """{pair: F} of the accepted pairs of a pairs file (also in the supervision h5 ``output``), from poses or
+    from the teacher."""
+    if model is not None:
+        if distributed.is_main():
+            pose_supervision(model, pairs, output)
+        distributed.barrier()
+    else:
+        bootstrap.main(conf["bootstrap"], teacher_matcher(teacher), image_dir, pairs, output, device=device)
+    return bootstrap.read_supervision(output)
+
+
+def finetune_config(conf, output, image_dir, image_size, update):
+    """The trainer config of the adapted model (update 'weights') or of the BatchNorm-only control."""
+    train = conf["train"]
+    config = {
+        "seed": train["seed"], "output": str(output / "runs" / ("bn_only" if update == "batchnorm" else "adapted")),
+        "model": {"conf": conf["base"]["conf"], "weights": conf["base"]["weights"], "train_pad_num_gt_min": 100},
+        "data": {"image_size": image_size,
+                 "train": [{"collection": str(output), "images": str(Path(image_dir).resolve()),
+                            "pairs": "pairs-train.txt", "supervision": "bootstrap", "bootstrap": "supervision-train.h5"}]},
+        "loss": {"lambda": train["lambda"], "coarse_loss": "bce"},
+        "optim": {"lr": train["lr"], "weight_decay": 0.01, "batch_size": train["batch_size"], "steps": train["steps"],
+                  "warmup_steps": min(20, train["steps"] // 5), "grad_clip": 0.5, "precision": "bf16",
+                  "update": update, "batchnorm": train["batchnorm"]},
+        "schedule": {"checkpoint_every": train["eval_every"], "log_every": 10, "eval_every": 0},
+        "bootstrap": conf["bootstrap"],
+    }
+    if update == "weights":
+        config["data"]["eval"] = {"collection": str(output), "images": str(Path(image_dir).resolve()),
+                                  "pairs": "pairs-holdout-scored.txt", "supervision": "bootstrap",
+                                  "bootstrap": "supervision-holdout.h5", "max_pairs": conf["guard"]["max_pairs"],
+                                  "threshold": conf["guard"]["threshold"],
+                                  "min_inliers": conf["bootstrap"]["min_inliers"]}
+        config["schedule"].update(eval_every=train["eval_every"], keep_best="inliers")
+        if conf["rounds"] > 1 and conf["supervision"] == "bootstrap":
+            config["schedule"]["bootstrap_every"] = math.ceil(train["steps"] / conf["rounds"])
+    return config
+
+
+def training_size(long_side, image_dir, names):
+    """[W, H]: the long side given, the median aspect of the images, both multiples of 32."""
+    shapes = [read_image(Path(image_dir) / name, grayscale=True).shape for name in names[:: max(1, len(names) // 20)]]
+    aspect = float(np.median([h / w for h, w in shapes]))
+    short = max(32, int(round(long_side * min(aspect, 1 / aspect) / 32)) * 32)
+    return [long_side, short] if aspect <= 1 else [short, long_side]
+
+
+def sfm_summary(output, image_dir, pairs, names, matcher_conf, weights, device=None):
+    """hloc-format matching of the held-out pairs, then a pycolmap reconstruction of the held-out images."""
+    dense = copy.deepcopy(match_dense.confs["scenes_base"])
+    dense["model"].update(conf=matcher_conf, weights=str(weights))
+    dense["preprocessing"]["resize_max"] = get_conf(matcher_conf)["preprocessing"]["resize_max"]
+    features, matches = match_dense.main(dense, pairs, image_dir, export_dir=output, device=device)
+    model = reconstruction.main(output, image_dir, pairs, features, matches, image_list=names,
+                                camera_mode=reconstruction.pycolmap.CameraMode.AUTO)
+    if model is None:
+        return {"images": len(names), "registered": 0, "points": 0, "track_length": None, "reprojection_error_px": None}
+    return {"images": len(names), "registered": model.num_reg_images(), "points": model.num_points3D(),
+            "track_length": model.compute_mean_track_length(),
+            "reprojection_error_px": model.compute_mean_reprojection_error()}
+
+
+def cached(path, compute):
+    """JSON of ``path``, computed and written (atomically) if it is missing."""
+    if path.exists():
+        return json.loads(path.read_text())
+    value = compute()
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(value, indent=1))
+    return value
+
+
+def match_picture(path, image_dir, pair, F, matcher_conf, weights, threshold, title):
+    image0, image1 = (read_image(Path(image_dir) / name) for name in pair)
+    conf = get_conf(matcher_conf, weights=str(weights))
+    kpts0, kpts1, _ = match_image_pair(load_model(conf["model"]), image0, image1, conf["preprocessing"])
+    plot_matches(path, image0, image1, kpts0, kpts1, evaluate.epipolar_errors(kpts0, kpts1, F), threshold, title=title)
+
+
+def report_table(rows):
+    """Markdown table of the measures of every row."""
+    lines = ["| model | agreement (%) | inliers / pair | inlier ratio (%) | matches / pair | SfM registered | "
+             "points | track length | reproj. error (px) |", "|---|---|---|---|---|---|---|---|---|"]
+    fmt = (lambda v, spec: "–" if v is None else format(v, spec))
+    for name, row in rows.items():
+        held, sfm = row["agreement"], row["sfm"]
+        lines.append(f"| {name} | {held['agreement']:.1f} | {held['inliers']:.1f} | {held['inlier_ratio']:.1f} | "
+                     f"{held['matches']:.1f} | {sfm['registered']}/{sfm['images']} | {sfm['points']} | "
+                     f"{fmt(sfm['track_length'], '.2f')} | {fmt(sfm['reprojection_error_px'], '.2f')} |")
+    if all("pose" in row for row in rows.values()):
+        lines += ["", "| model | AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|---|"]
+        lines += [f"| {name} | {row['pose']['auc@5']:.1f} | {row['pose']['auc@10']:.1f} | {row['pose']['auc@20']:.1f} "
+                  f"| {row['pose']['precision']:.1f} |" for name, row in rows.items()]
+    return "\n".join(lines)
+
+
+def resolve(conf, teacher_conf, model):
+    """The configuration with its defaults filled in: base weights, teacher, supervision."""
+    conf = copy.deepcopy(conf)
+    if conf["base"]["weights"] is None:
+        conf["base"]["weights"] = get_conf(conf["base"]["conf"])["model"].get("weights")
+    if conf["base"]["weights"] is None or not Path(conf["base"]["weights"]).is_file():
+        raise FileNotFoundError(f"Base weights {conf['base']['weights']} of '{conf['base']['conf']}' do not exist; "
+                                "pass the checkpoint (--weights).")
+    conf["base"]["weights"] = str(Path(conf["base"]["weights"]).resolve())
+    if teacher_conf is None or teacher_conf.get("conf") is None:
+        conf["teacher"].update(conf["base"])
+    conf["supervision"] = "pose" if model is not None else "bootstrap"
+    return conf
+
+
+def check(conf, source="adapt conf"):
+    number = config_io.check_number
+    number(conf["holdout"], "holdout", source, above=0, maximum=0.5)
+    number(conf["rounds"], "rounds", source, integer=True, minimum=1)
+    number(conf["pairs"]["num_matched"], "pairs.num_matched", source, integer=True, minimum=0)
+    number(conf["pairs"]["sequential"], "pairs.sequential", source, integer=True, minimum=0)
+    number(conf["guard"]["threshold"], "guard.threshold", source, above=0)
+    number(conf["guard"]["max_pairs"], "guard.max_pairs", source, integer=True, minimum=1)
+    number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
+    number(conf["teacher"]["long_side"], "teacher.long_side", source, integer=True, minimum=64)
+    number(conf["train"]["eval_every"], "train.eval_every", source, integer=True, minimum=1)
+    if conf["pairs"]["retrieval"] not in extract_global.confs:
+        raise config_io.ConfigError(f"{source}: 'pairs.retrieval' must be one of {sorted(extract_global.confs)}, "
+                                    f"got {conf['pairs']['retrieval']!r}.")
+    if not conf["pairs"]["num_matched"] and not conf["pairs"]["sequential"]:
+        raise config_io.ConfigError(f"{source}: no pairs: give pairs.num_matched (retrieval) or pairs.sequential.")
+
+
+def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_pairs=None, device=None):
+    """Adapt ``conf["base"]`` to the images of ``image_dir`` into ``output``; returns the adapted.json dict.
+
+    conf: a name of ``confs`` or overrides of its keys; pairs: an hloc pairs file to train on instead of
+    retrieval; model: a COLMAP model of (some of) the images, for F from poses; eval_model + eval_pairs:
+    the relative-pose benchmark of the report.
+    """
+    start = time.perf_counter()
+    overrides = confs[conf] if isinstance(conf, str) else conf
+    conf = config_io.merge(confs["default"], overrides, "adapt conf")
+    check(conf)
+    if (eval_model is None) != (eval_pairs is None):
+        raise ValueError("eval_model and eval_pairs go together (the relative-pose benchmark of the report).")
+    image_dir, output = Path(image_dir), Path(output)
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image folder {image_dir} does not exist.")
+    conf = resolve(conf, overrides.get("teacher"), model)
+    inputs = {"images": str(image_dir.resolve()), "pairs": pairs and str(Path(pairs).resolve()),
+              "model": model and str(Path(model).resolve())}
+    output.mkdir(parents=True, exist_ok=True)
+    _, _, device = distributed.setup(device)
+    # one run per output folder: rank 0 holds the lock, the other ranks follow its barriers
+    with exclusive([output / "adapted.json"], timeout=0) if distributed.is_main() else contextlib.nullcontext():
+        recorded = output / "adapt-config.json"
+        current = json.loads(json.dumps({"conf": conf, "inputs": inputs}))
+        if recorded.exists():
+            config_io.check_unchanged(json.loads(recorded.read_text()), current, str(recorded))
+        distributed.barrier()
+        if distributed.is_main():
+            with atomic_write(recorded) as tmp:
+                tmp.write_text(json.dumps(current, indent=1))
+        _adapt(conf, image_dir, output, pairs, model, eval_model, eval_pairs, device)
+        distributed.barrier()
+    logger.info("Adapted in %.1f min: %s", (time.perf_counter() - start) / 60, output / "adapted.json")
+    return json.loads((output / "adapted.json").read_text())
+
+
+def _adapt(conf, image_dir, output, pairs, model, eval_model, eval_pairs, device):
+    start = time.perf_counter()
+
+    def lap(step):
+        logger.info("Adapt: %s (%.1f min)", step, (time.perf_counter() - start) / 60)
+
+    names, long_side = list_collection(image_dir)
+    scale = long_side / REFERENCE_LONG_SIDE
+    conf = copy.deepcopy(conf)
+    conf["bootstrap"]["ransac_threshold"] *= scale
+    conf["guard"]["threshold"] *= scale
+    train_names, holdout_names = split_names(names, conf["holdout"])
+    subsets = {"train": train_names, "holdout": holdout_names}
+    if distributed.is_main():
+        build_pairs(conf, image_dir, subsets, output, pairs, device)
+    distributed.barrier()
+    files = {subset: output / f"pairs-{subset}.txt" for subset in subsets}
+
+    # 2. supervision of the training pairs and of the held-out pairs
+    reference = {}
+    for subset in ("train", "holdout"):
+        if not parse_pairs(files[subset]):
+            raise ValueError(f"No {subset} pairs among the {len(train_names if subset == 'train' else holdout_names)} "
+                             f"{subset} images of {image_dir} (retrieval floor {conf['pairs']['min_score']}); give "
+                             "--sequential N for an image sequence, or --pairs.")
+        reference[subset] = supervise(conf, image_dir, files[subset], output / f"supervision-{subset}.h5",
+                                      conf["teacher"], model, device)
+    source = "the poses of " + str(model) if model is not None else f"the teacher '{conf['teacher']['conf']}'"
+    for subset, minimum in (("train", MIN_TRAIN_PAIRS), ("holdout", MIN_HOLDOUT_PAIRS)):
+        listed = len(parse_pairs(files[subset]))
+        logger.info("Supervision: %s gave F for %d of %d %s pairs", source, len(reference[subset]), listed, subset)
+        if len(reference[subset]) < minimum:
+            raise ValueError(
+                f"{source} gave F for only {len(reference[subset])} of the {listed} {subset} pairs of {image_dir} "
+                f"(at least {minimum} needed; bootstrapping keeps pairs with >= {conf['bootstrap']['min_matches']} "
+                f"matches and >= {conf['bootstrap']['min_inliers']} inliers): do the images share views? A stronger "
+                "--teacher, --sequential N, more retrieval pairs or lower --min-matches may help.")
+
+    lap("pairs and supervision")
+    # the held-out pairs the guard and the report score: the first supervised ones
+    if distributed.is_main():
+        write_pairs(output / "pairs-holdout-scored.txt", sorted(reference["holdout"])[:conf["guard"]["max_pairs"]])
+
+    # 3-4. fine-tuning with the guard, and the BatchNorm-only control
+    image_size = training_size(conf["train"]["long_side"], image_dir, train_names)
+    weights = {"base": Path(conf["base"]["weights"])}
+    weights["bn_only"] = trainer.main(finetune_config(conf, output, image_dir, image_size, "batchnorm"),
+                                      resume=True, device=device)
+    lap("BatchNorm-only control")
+    scores, best_step = {}, None  # rows the guard scored: the base at step 0, the adapted model at its best step
+    if not conf["bn_only"]:
+        config = finetune_config(conf, output, image_dir, image_size, "weights")
+        trainer.main(config, resume=True, device=device)
+        run = Path(config["output"])
+        best_step = trainer.best_evaluation(run, "inliers")[0]
+        weights["adapted"] = run / "best.pt"
+        scores = {"base": run / "eval" / "step000000.json", "adapted": run / "eval" / f"step{best_step:06d}.json"}
+
+    lap("fine-tuning with the guard")
+    if distributed.is_main():
+        run = {"names": names, "subsets": subsets, "files": files, "reference": reference, "source": source,
+               "image_size": image_size, "weights": weights, "scores": scores, "best_step": best_step}
+        report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap)
+
+
+def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
+    """The held-out measures of every row, the guard's choice into model.pt, report.md and adapted.json.
+
+    run: what the steps before found and made (names, subsets, files, reference F's, weights of every row, the
+    guard's scores and best step)."""
+    names, files, reference, source = run["names"], run["files"], run["reference"], run["source"]
+    train_names, holdout_names = run["subsets"]["train"], run["subsets"]["holdout"]
+    image_size, weights, scores, best_step = run["image_size"], run["weights"], run["scores"], run["best_step"]
+    holdout = dict(sorted(reference["holdout"].items())[:conf["guard"]["max_pairs"]])
+    scored = output / "pairs-holdout-scored.txt"
+    base_conf = conf["base"]["conf"]
+    paired = sorted({name for pair in holdout for name in pair})  # what SfM of the scored pairs can register
+    rows = {}
+    for row, row_weights in weights.items():
+        folder = output / "report" / row
+        held = cached(scores.get(row, folder / "agreement.json"), lambda: evaluate.agreement(
+            image_dir, holdout, base_conf, row_weights, conf["guard"]["threshold"], conf["bootstrap"]["min_inliers"],
+            device=device))
+        rows[row] = {
+            "agreement": {k: held[k] for k in evaluate.AGREEMENT_KEYS},
+            "sfm": cached(folder / "sfm.json", lambda: sfm_summary(folder / "sfm", image_dir, scored, paired,
+                                                                    base_conf, row_weights, device)),
+        }
+        lap(f"held-out measures of {row}")
+        if eval_model is not None:
+            rows[row]["pose"] = cached(folder / "pose.json", lambda: {
+                k: v for k, v in evaluate.main(image_dir, eval_model, eval_pairs, conf=base_conf, weights=row_weights,
+                                               device=device).items() if k != "pairs"})
+            lap(f"pose benchmark of {row}")
+
+    # the output: the candidate the guard keeps
+    candidate = "bn_only" if conf["bn_only"] else "adapted"
+    if conf["bn_only"]:
+        kept = rows["bn_only"]["agreement"]["inliers"] > rows["base"]["agreement"]["inliers"]
+        best_step = conf["train"]["steps"] if kept else 0
+    else:
+        kept = best_step > 0
+    selected = candidate if kept else "base"
+    final = output / "model.pt"
+    with atomic_write(final) as tmp:
+        shutil.copyfile(weights[selected], tmp)
+    read_checkpoint(final)  # the copy must load
+    for row in ("base", candidate):
+        pair = next(iter(holdout))
+        match_picture(output / f"matches_{row}.png", image_dir, pair, holdout[pair], base_conf, weights[row],
+                      conf["guard"]["threshold"], f"{row} (against the held-out F)")
+    verdict = (f"The guard kept **{selected}** (best held-out inliers at step {best_step})." if kept else
+               f"No {candidate} checkpoint beat the base on the held-out pairs: **the output is the base**, unchanged.")
+    markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
+                f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
+                f"{source}: F for {len(reference['train'])} of {len(parse_pairs(files['train']))} training pairs; "
+                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}, BatchNorm "
+                f"{conf['train']['batchnorm']}.\n\n{verdict}\n\nHeld-out pairs ({len(holdout)}) scored against their F "
+                f"(inliers within {conf['guard']['threshold']:.2f} px); SfM of their {len(paired)} images; "
+                f"bn_only = the same steps with BatchNorm statistics only (no weight update).\n\n{report_table(rows)}\n\n"
+                f"Pictures: {', '.join(f'matches_{r}.png' for r in ('base', candidate))} (green: within the threshold "
+                "of the held-out F).\n")
+    with atomic_write(output / "report.md") as tmp:
+        tmp.write_text(markdown)
+    adapted = {"conf": base_conf, "weights": str(final.resolve()), "selected": selected, "best_step": best_step,
+               "base_weights": conf["base"]["weights"], "teacher": conf["teacher"], "supervision": conf["supervision"],
+               "image_size": image_size, "rows": rows}
+    with atomic_write(output / "adapted.json") as tmp:
+        tmp.write_text(json.dumps(adapted, indent=1))
+    print(markdown)
+    return adapted

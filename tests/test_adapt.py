@@ -1,0 +1,104 @@
+"""``adapt``: one command from a folder of images to an adapted matcher, its guard, control and report."""
+import json
+import shutil
+
+import pytest
+import torch
+
+from scenes_hloc.cli import main as cli_main
+from scenes_hloc.config import ConfigError
+from scenes_hloc.io.pairs import parse_pairs, write_pairs
+from scenes_hloc.models import PACKAGED_WEIGHTS
+from scenes_hloc.models.checkpoint import read_checkpoint
+from scenes_hloc.pipelines import adapt
+
+pytestmark = pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base")
+
+# 24 renders of 320x240: the teacher at their size, small pair thresholds, two steps, 3 held-out pairs scored
+SMALL = {"pairs": {"num_matched": 3, "sequential": 2}, "holdout": 0.25, "teacher": {"long_side": 320},
+         "bootstrap": {"min_matches": 10, "min_inliers": 8},
+         "train": {"steps": 2, "eval_every": 1, "long_side": 160}, "guard": {"max_pairs": 3}}
+
+
+def _images(collection, tmp_path):
+    """The collection's images alone, as a user's folder: no poses, no depth."""
+    folder = tmp_path / "photos"
+    shutil.copytree(collection / "images", folder)
+    return folder
+
+
+def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tmp_path, fast_base):
+    images, output = _images(indoor_320, tmp_path), tmp_path / "adapted"
+    posed = {"eval_model": indoor_320 / "sparse",
+             "eval_pairs": write_pairs(tmp_path / "test-pairs.txt", parse_pairs(indoor_320 / "pairs-test.txt")[:3])}
+    result = adapt.main(SMALL, images, output, **posed)
+    saved = json.loads((output / "adapted.json").read_text())
+    assert saved["conf"] == "scenes_base" and saved["selected"] in ("adapted", "base")
+    assert saved["supervision"] == "bootstrap" and saved["teacher"]["conf"] == "scenes_base"
+    state, header = read_checkpoint(output / "model.pt")
+    assert header["arch"] == "matchformer" and state
+    assert set(result["rows"]) == {"base", "bn_only", "adapted"}
+    for row in result["rows"].values():
+        assert row["agreement"]["n_pairs"] == 3 and row["sfm"]["images"] <= 6 and "auc@10" in row["pose"]
+    # the guard scored the base (step 0) and every step; the run's best is what adapted.json points at
+    records = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["kind"] == "eval"] == [0, 1, 2]
+    assert (saved["selected"] == "base") == (saved["best_step"] == 0)
+    report = (output / "report.md").read_text()
+    assert "| bn_only |" in report and "| adapted |" in report and "AUC@10" in report
+    assert (output / "matches_base.png").stat().st_size > 1000 and (output / "matches_adapted.png").exists()
+    # the control moved BatchNorm statistics only
+    bn, _ = read_checkpoint(output / "runs" / "bn_only" / "model.pt")
+    base, _ = read_checkpoint(PACKAGED_WEIGHTS / "scenes_base.pt")
+    assert all(torch.equal(bn[k].float(), base[k].float()) for k in base if k.endswith("weight"))
+    assert any(not torch.equal(bn[k].float(), base[k].float()) for k in base if k.endswith("running_mean"))
+
+    # rerunning the command resumes (here: finds everything done); another setting is refused, naming it
+    written = (output / "model.pt").stat().st_mtime_ns
+    adapt.main(SMALL, images, output, **posed)
+    assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written
+    with pytest.raises(ConfigError, match=r"adapt-config\.json.*train\.lr: 3e-05 -> 0\.001"):
+        adapt.main({**SMALL, "train": {**SMALL["train"], "lr": 1e-3}}, images, output)
+
+
+def test_a_student_that_never_beats_the_base_leaves_the_base(indoor_320, tmp_path, fast_base):
+    """lr 0 with frozen BatchNorm: every checkpoint is the base, so none beats it and the output is the base."""
+    images, output = _images(indoor_320, tmp_path), tmp_path / "unchanged"
+    result = adapt.main({**SMALL, "train": {**SMALL["train"], "lr": 0.0}}, images, output)
+    assert result["selected"] == "base" and result["best_step"] == 0
+    assert "the output is the base" in (output / "report.md").read_text()
+    state, _ = read_checkpoint(output / "model.pt")
+    base, _ = read_checkpoint(PACKAGED_WEIGHTS / "scenes_base.pt")
+    assert all(torch.equal(state[k].float(), base[k].float()) for k in base)
+
+
+def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_base, capsys):
+    few = tmp_path / "few"
+    few.mkdir()
+    for path in sorted((indoor_320 / "images").iterdir())[:3]:
+        shutil.copy(path, few / path.name)
+    with pytest.raises(ValueError, match=r"few holds 3 images; adapting needs at least 8"):
+        adapt.main(SMALL, few, tmp_path / "out-few")
+    # a teacher that accepts no pair: the message says what was found, and nothing is half-written
+    images, output = _images(indoor_320, tmp_path), tmp_path / "out-strict"
+    strict = {**SMALL, "bootstrap": {"min_matches": 10 ** 6, "min_inliers": 8}}
+    with pytest.raises(ValueError, match=r"teacher 'scenes_base' gave F for only 0 of the \d+ train pairs"):
+        adapt.main(strict, images, output)
+    assert not (output / "model.pt").exists() and not (output / "adapted.json").exists()
+    # the command line: one line naming the problem, exit status 1
+    assert cli_main(["adapt", "--images", str(few), "--output", str(tmp_path / "cli")]) == 1
+    assert "holds 3 images" in capsys.readouterr().err
+
+
+def test_bn_only_from_the_command_line(indoor_320, tmp_path, fast_base, capsys):
+    """--bn-only: the control is the candidate; the output is it where it beats the base, else the base."""
+    images, output = _images(indoor_320, tmp_path), tmp_path / "bn"
+    code = cli_main(["adapt", "--images", str(images), "--output", str(output), "--bn-only", "--num-matched", "3",
+                     "--sequential", "2", "--holdout", "0.25", "--min-matches", "10", "--min-inliers", "8",
+                     "--teacher-long-side", "320", "--steps", "2", "--long-side", "160"])
+    assert code == 0, capsys.readouterr().err
+    saved = json.loads((output / "adapted.json").read_text())
+    assert set(saved["rows"]) == {"base", "bn_only"} and saved["selected"] in ("bn_only", "base")
+    assert (saved["selected"] == "bn_only") == (saved["rows"]["bn_only"]["agreement"]["inliers"]
+                                                > saved["rows"]["base"]["agreement"]["inliers"])
+    assert "| bn_only |" in (output / "report.md").read_text() and not (output / "runs" / "adapted").exists()
