@@ -293,6 +293,10 @@ def network_inputs(batch):
     return data, hw_c
 
 
+def batchnorm_layers(network):
+    return [m for m in network.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
 @torch.no_grad()
 def batchnorm_step(network, batch, autocast, world_size):
     """The BatchNorm-only control: one train-mode forward without gradients (running statistics move,
@@ -301,11 +305,10 @@ def batchnorm_step(network, batch, autocast, world_size):
     with autocast:
         network(data)
     if world_size > 1:
-        for module in network.modules():
-            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
-                for buffer in (module.running_mean, module.running_var):
-                    torch.distributed.all_reduce(buffer)
-                    buffer /= world_size
+        for module in batchnorm_layers(network):
+            for buffer in (module.running_mean, module.running_var):
+                torch.distributed.all_reduce(buffer)
+                buffer /= world_size
     return {"matches": torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))}
 
 
@@ -596,9 +599,8 @@ def _train(conf, output, resume, rank, world_size, device):
 def freeze_batchnorm(network):
     """BatchNorm layers in eval mode: they normalise with their running statistics and leave them as they are
     (their affine weights still train)."""
-    for module in network.modules():
-        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
-            module.eval()
+    for module in batchnorm_layers(network):
+        module.eval()
 
 
 def parameters_in_sync(network, world_size):
