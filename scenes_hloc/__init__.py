@@ -1,4 +1,5 @@
 """SCENES: self-supervised epipolar fine-tuning of detector-free matchers, as an hloc plugin."""
+import zlib  # first: a libz loaded after pycolmap binds to pycolmap's zlib, compression aborts
 import logging
 
 __version__ = "0.1.0"
@@ -11,7 +12,7 @@ if not logger.handlers:
     logger.setLevel(logging.INFO)
     logger.propagate = False
 
-from .hloc_plugin import register_if_available as _register_if_available  # noqa: E402
-from .hloc_plugin import register_with_hloc  # noqa: E402,F401
+from .hloc_plugin import register_with_hloc  # noqa: E402
 
-_register_if_available()
+__all__ = ["__version__", "logger", "register_with_hloc"]
+del zlib  # loaded is all it is for

@@ -1,4 +1,5 @@
 """Registration with hloc, against a minimal stand-in package laid out like hloc (real hloc is not installable here)."""
+import os
 import subprocess
 import sys
 import textwrap
@@ -66,16 +67,22 @@ def load_model(conf):
 '''
 
 
-@pytest.fixture
-def fake_hloc(tmp_path, monkeypatch):
-    root = tmp_path / "site"
+def make_fake_hloc(root):
+    """The stand-in hloc under ``root`` (its import path); like the real one, it imports pycolmap first."""
     (root / "hloc" / "matchers").mkdir(parents=True)
     (root / "hloc" / "utils").mkdir()
-    (root / "hloc" / "__init__.py").write_text("import logging\nlogger = logging.getLogger('hloc')\n")
+    (root / "hloc" / "__init__.py").write_text("import logging\n\nimport pycolmap  # noqa: F401\n\n"
+                                               "logger = logging.getLogger('hloc')\n")
     (root / "hloc" / "matchers" / "__init__.py").write_text("")
     (root / "hloc" / "utils" / "__init__.py").write_text("")
     (root / "hloc" / "utils" / "base_model.py").write_text(BASE_MODEL)
     (root / "hloc" / "match_dense.py").write_text(MATCH_DENSE)
+    return root
+
+
+@pytest.fixture
+def fake_hloc(tmp_path, monkeypatch):
+    root = make_fake_hloc(tmp_path / "site")
     monkeypatch.syspath_prepend(str(root))
     for name in [m for m in sys.modules if m == "hloc" or m.startswith("hloc.")]:
         monkeypatch.delitem(sys.modules, name)
@@ -109,24 +116,28 @@ def test_register_makes_hloc_load_the_scenes_matcher(fake_hloc):
         model({"image0": image})
 
 
-def test_import_registers_automatically_when_hloc_is_importable(fake_hloc):
+def test_registration_is_explicit(fake_hloc):
     code = textwrap.dedent("""
+        import sys
         import scenes_hloc
+        assert "hloc" not in sys.modules and "pycolmap" not in sys.modules, "import scenes_hloc imported hloc"
+        assert "scenes_aachen" in scenes_hloc.register_with_hloc()
         import hloc.match_dense
         assert "scenes_aachen" in hloc.match_dense.confs, sorted(hloc.match_dense.confs)
         print("ok")
     """)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                            env={**__import__("os").environ, "PYTHONPATH": str(fake_hloc)})
+                            env={**os.environ, "PYTHONPATH": str(fake_hloc)})
     assert result.returncode == 0 and "ok" in result.stdout, result.stderr
 
 
-def test_broken_hloc_only_warns(tmp_path, monkeypatch):
+def test_broken_hloc_raises_at_registration(tmp_path, monkeypatch):
     root = tmp_path / "site"
     (root / "hloc").mkdir(parents=True)
     (root / "hloc" / "__init__.py").write_text("raise ImportError('lightglue is missing')\n")
     monkeypatch.syspath_prepend(str(root))
     for name in [m for m in sys.modules if m == "hloc" or m.startswith("hloc.")]:
         monkeypatch.delitem(sys.modules, name)
-    from scenes_hloc import hloc_plugin
-    assert hloc_plugin.register_if_available() == []
+    import scenes_hloc
+    with pytest.raises(ImportError, match="lightglue is missing"):
+        scenes_hloc.register_with_hloc()

@@ -1,0 +1,143 @@
+"""Import order with hloc installed: pycolmap's wheel exports its own zlib symbols, and a system libz loaded
+after it binds part of itself to them, so every later compression aborts ("double free or corruption").
+scenes_hloc's entry points load zlib before anything else; these subprocesses check the order (the crash does
+not reproduce everywhere) and that PNG and gzip-h5 writes work after pycolmap is loaded.
+
+They run Python with -S: a site ``.pth`` file may import zlib at start-up (tempfile does) and hide the order.
+"""
+import os
+import site
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+
+import scenes_hloc
+from scenes import small_config
+from test_hloc_plugin import make_fake_hloc
+
+REPO = Path(scenes_hloc.__file__).resolve().parents[1]
+
+# Records the modules in the order their loading starts (the audit event fires for modules not yet loaded).
+PRELUDE = """
+import sys
+PRELOADED = "zlib" in sys.modules
+ORDER = []
+sys.addaudithook(lambda event, args: event == "import" and ORDER.append(args[0]))
+"""
+
+WRITE_FILES = """
+import zlib
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+from PIL import Image
+
+out = Path(sys.argv[1])
+image = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+ok, encoded = cv2.imencode(".png", image)
+assert ok and (cv2.imdecode(encoded, cv2.IMREAD_COLOR) == image).all()
+assert cv2.imwrite(str(out / "cv2.png"), image)
+Image.fromarray(image).save(out / "pil.png")
+assert zlib.decompress(zlib.compress(image.tobytes())) == image.tobytes()
+with h5py.File(out / "data.h5", "w") as f:
+    f.create_dataset("image", data=image, compression="gzip")
+print("wrote")
+"""
+
+
+def image():
+    return (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+
+
+def run_python(*code, paths=(), args=()):
+    """The ``code`` pieces after PRELUDE in ``python -S`` with ``paths``, this repo and the site directories
+    importable."""
+    sites = [*site.getsitepackages(), site.getusersitepackages()]
+    path = [*map(str, paths), str(REPO), *sites, *filter(None, [os.environ.get("PYTHONPATH")])]
+    script = "\n".join(map(textwrap.dedent, [PRELUDE, *code]))
+    result = subprocess.run([sys.executable, "-S", "-c", script, *map(str, args)], capture_output=True,
+                            text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(path)})
+    assert result.returncode == 0, result.stdout + result.stderr
+    if "preloaded" in result.stdout:
+        pytest.skip("this Python loads zlib at start-up even with -S: the import order cannot be seen")
+    return result.stdout
+
+
+def assert_files_read_back(out):
+    np.testing.assert_array_equal(cv2.imread(str(out / "cv2.png")), image())
+    np.testing.assert_array_equal(np.asarray(Image.open(out / "pil.png")), image())
+    with h5py.File(out / "data.h5", "r") as f:
+        assert f["image"].compression == "gzip"
+        np.testing.assert_array_equal(f["image"][()], image())
+
+
+ZLIB_FIRST = """
+if PRELOADED:
+    print("preloaded")
+assert "pycolmap" in sys.modules, "pycolmap was never imported: nothing checked"
+before = ORDER[:ORDER.index("pycolmap")]
+assert "zlib" in before, f"pycolmap was imported before zlib, after {before[-6:]}"
+"""
+
+
+def test_import_scenes_hloc_first_loads_zlib_before_hloc_and_pycolmap(tmp_path):
+    fake = make_fake_hloc(tmp_path / "site")
+    run_python("""
+        import scenes_hloc
+        assert ORDER[ORDER.index("scenes_hloc") + 1] == "zlib", ORDER[:8]
+        loaded = {"hloc", "pycolmap", "torch", "numpy", "scenes_hloc.models"} & set(sys.modules)
+        assert not loaded, f"import scenes_hloc imported {loaded}"
+        scenes_hloc.register_with_hloc()
+        assert ORDER.index("zlib") < ORDER.index("hloc"), ORDER[:8]
+    """, ZLIB_FIRST, paths=[fake])
+
+
+def test_geometry_imports_no_hloc_pycolmap_or_models(tmp_path):
+    fake = make_fake_hloc(tmp_path / "site")
+    run_python("""
+        import scenes_hloc.geometry
+        loaded = {"hloc", "pycolmap", "scenes_hloc.models"} & set(sys.modules)
+        assert not loaded, f"import scenes_hloc.geometry imported {loaded}"
+    """, paths=[fake])
+
+
+def test_registered_process_writes_png_and_gzip_h5(tmp_path):
+    fake = make_fake_hloc(tmp_path / "site")
+    out = tmp_path / "out"
+    out.mkdir()
+    stdout = run_python("""
+        import scenes_hloc
+        assert "scenes_aachen" in scenes_hloc.register_with_hloc()
+        import hloc.match_dense
+        assert "scenes_aachen" in hloc.match_dense.confs
+    """, ZLIB_FIRST, WRITE_FILES, paths=[fake], args=[out])
+    assert "wrote" in stdout
+    assert_files_read_back(out)
+
+
+def test_scenes_hloc_command_loads_zlib_first_and_writes_png_and_gzip_h5(tmp_path):
+    config = tmp_path / "synth.yaml"
+    config.write_text(yaml.safe_dump(small_config("synth_indoor", num_images=4)))
+    out = tmp_path / "out"
+    out.mkdir()
+    # What the console script generated by pip runs (re, sys, then the entry point), then a command that
+    # imports pycolmap (the COLMAP model) and writes PNGs, then more writes in the same process.
+    stdout = run_python(f"""
+        import re
+        from scenes_hloc.cli import main
+        assert ORDER[ORDER.index("scenes_hloc") + 1] == "zlib", ORDER[:8]
+        assert main(["synth", "--config", {str(config)!r}, "--output", {str(tmp_path / "synth")!r}]) == 0
+    """, ZLIB_FIRST, WRITE_FILES, args=[out])
+    assert "wrote" in stdout
+    assert len(list((tmp_path / "synth").rglob("*.png"))) == 4
+    assert_files_read_back(out)
