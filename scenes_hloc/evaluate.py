@@ -239,7 +239,7 @@ def summarize_agreement(rows):
 def agreement(image_dir, fundamentals, conf, weights=None, threshold=1.0, min_inliers=20, output=None, device=None):
     """How well a matcher's matches agree with reference F's: {AGREEMENT_KEYS..., "pairs": rows}.
 
-    fundamentals: {(name0, name1): F [3, 3]} in original-image pixels (``bootstrap.read_supervision``);
+    fundamentals: {(name0, name1): F [3, 3]} in original-image pixels (``io.supervision.read_supervision``);
     threshold: inlier distance (px) to both epipolar lines. Also written as JSON to ``output``.
     """
     if not fundamentals:

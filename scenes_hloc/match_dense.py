@@ -36,31 +36,21 @@ from tqdm import tqdm
 from . import logger
 from .config import number_argument
 from .io import exclusive
-from .io.h5 import find_pair, list_h5_names, matches_from_indices, names_to_pair, open_h5, write_features, write_h5
+from .io.h5 import (add_matches, find_pair, list_h5_names, open_h5, read_dense_matches, write_dense_matches,
+                    write_features, write_h5)
 from .io.pairs import parse_pairs, unique_unordered
 from .matching import preprocess, read_image
+from . import models
 from .models import MODEL_MODULES, default_device, get_conf, load_model
 
 MODEL_NAME = "scenes"  # the hloc matcher module (hloc.matchers.scenes, see hloc_plugin)
 FLUSH_SECONDS = 60  # raw matches reach the disk at least this often, so a crash loses little work
 
-# registry conf of each matcher (scenes_hloc.models.confs), resolved only when the model is built
-MATCHERS = {
-    # fine-tuned with SCENES
-    "scenes": "scenes",
-    "scenes_matchformer_lite": "matchformer_lite_sea",
-    "scenes_matchformer_large": "matchformer_large_la",
-    "scenes_aspanformer_outdoor": "aspanformer_outdoor",
-    "scenes_aspanformer_indoor": "aspanformer_indoor",
-    # their un-fine-tuned bases
-    "scenes_base": "scenes_base",
-    "matchformer_lite": "matchformer_lite_sea",
-    "matchformer_large": "matchformer_large_la",
-    "aspanformer_outdoor": "aspanformer_outdoor",
-    "aspanformer_indoor": "aspanformer_indoor",
-    # no weights needed: runs on a fresh machine
-    "sift": "sift",
-}
+# the matchers match_dense offers, under their registry names (scenes_hloc.models.confs): every conf of a
+# detector-free architecture (the package's own, every released variant, and its ``scenes_`` fine-tune
+# conf) and sift (no weights needed: runs on a fresh machine); peers stay sparse matchers
+MATCHERS = [name for name, conf in models.confs.items()
+            if conf["model"]["name"] in models.ARCHITECTURES or conf["model"]["name"] == "sift"]
 # registry matchers without a coarse match threshold
 THRESHOLDLESS = {"sift"}
 
@@ -68,7 +58,7 @@ THRESHOLDLESS = {"sift"}
 def _conf(matcher, resize_max, max_error, cell_size, suffix=""):
     return {
         "output": f"matches-{matcher}{suffix}",
-        "model": {"name": MODEL_NAME, "conf": MATCHERS[matcher], "weights": None,
+        "model": {"name": MODEL_NAME, "conf": matcher, "weights": None,
                   "match_threshold": None if matcher in THRESHOLDLESS else 0.2, "max_num_matches": None},
         "preprocessing": {"grayscale": True, "resize_max": resize_max, "dfactor": 8},
         "max_error": max_error,  # max distance (px) of a match to the keypoint it is assigned to
@@ -193,21 +183,8 @@ def _write_raw(match_path, results):
         return
     with write_h5(match_path) as hfile:
         for (name0, name1), (kpts0, kpts1, scores) in results.items():
-            _delete_pair(hfile, name0, name1)
-            group = hfile.create_group(names_to_pair(name0, name1))
-            group.create_dataset("keypoints0", data=kpts0)
-            group.create_dataset("keypoints1", data=kpts1)
-            group.create_dataset("scores", data=scores)
+            write_dense_matches(hfile, name0, name1, kpts0, kpts1, scores)
     results.clear()
-
-
-def _delete_pair(hfile, name0, name1):
-    while True:
-        try:
-            key, _ = find_pair(hfile, name0, name1)
-        except KeyError:
-            return
-        del hfile[key]
 
 
 def to_cpts(kpts, ps):
@@ -268,16 +245,6 @@ def one_to_one(ids0, ids1, scores):
     return matches[keep], scores[keep]
 
 
-def read_raw(hfile, name0, name1):
-    key, reverse = find_pair(hfile, name0, name1)
-    group = hfile[key]
-    for dataset in ("keypoints0", "keypoints1", "scores"):
-        if dataset not in group:
-            raise KeyError(f"{hfile.filename}: pair '{key}' has no raw dense matches ('{dataset}').")
-    kpts0, kpts1 = group["keypoints0"][()].astype(np.float32), group["keypoints1"][()].astype(np.float32)
-    return (kpts1, kpts0) if reverse else (kpts0, kpts1), group["scores"][()].astype(np.float32)
-
-
 def aggregate(conf, pairs, match_path, fixed_kpts, new_images, seeds, max_kps):
     """Quantise the raw matches of ``pairs`` into keypoints (hloc's aggregate_matches + assign_matches).
 
@@ -295,7 +262,7 @@ def aggregate(conf, pairs, match_path, fixed_kpts, new_images, seeds, max_kps):
     new_kpts, pair_matches = {}, {}
     with open_h5(match_path) as hfile:
         for name0, name1 in tqdm(pairs, desc="assigning keypoints", unit="pair", smoothing=0.1):
-            (kpts0, kpts1), scores = read_raw(hfile, name0, name1)
+            (kpts0, kpts1), scores = read_dense_matches(hfile, name0, name1)
             ids = []
             for name, kpts, side in ((name0, kpts0, 0), (name1, kpts1, 1)):
                 if name not in new_images:
@@ -313,7 +280,7 @@ def aggregate(conf, pairs, match_path, fixed_kpts, new_images, seeds, max_kps):
         if max_kps is not None:
             keypoints = {**fixed_kpts, **{name: kpts for name, (kpts, _) in new_kpts.items()}}
             for name0, name1 in tqdm(pairs, desc="re-assigning matches", unit="pair", smoothing=0.1):
-                (kpts0, kpts1), scores = read_raw(hfile, name0, name1)
+                (kpts0, kpts1), scores = read_dense_matches(hfile, name0, name1)
                 pair_matches[(name0, name1)] = one_to_one(nearest_ids(kpts0, keypoints[name0], conf["max_error"]),
                                                           nearest_ids(kpts1, keypoints[name1], conf["max_error"]),
                                                           scores)
@@ -418,15 +385,8 @@ def _match_and_assign(conf, pairs_path, image_dir, match_path, feature_path, fea
     num_keypoints.update({name: len(kpts) for name, (kpts, _) in new_kpts.items()})
     with write_h5(match_path) as hfile:
         for (name0, name1), (matches, scores) in pair_matches.items():
-            key, reverse = find_pair(hfile, name0, name1)
-            if reverse:  # raw matches of an interrupted run, stored in the other orientation
-                matches, name0 = matches[:, ::-1], name1
-            matches0, scores0 = matches_from_indices(matches, scores, num_keypoints[name0])
-            group = hfile[key]
-            for dataset, value in (("matches0", matches0), ("matching_scores0", scores0)):
-                if dataset in group:
-                    del group[dataset]
-                group.create_dataset(dataset, data=value)
+            # raw matches of an interrupted run may be stored in the other orientation: add_matches follows it
+            add_matches(hfile, name0, name1, matches, scores, num_keypoints)
 
 
 def main(conf, pairs, image_dir, export_dir=None, matches=None, features=None, features_ref=None, max_kps=8192,

@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 
 from scenes_hloc.models.aspanformer_attention import LayerNorm2d, bilinear_heads
-from scenes_hloc.models.aspanformer_fine import WINDOW_CHUNK, FineTransformer
+from scenes_hloc.models.loftr_transformer import WINDOW_CHUNK, LocalFeatureTransformer
 
 
 def grid_sample_heads(table, grid):
@@ -32,7 +32,7 @@ def test_bilinear_heads_equals_grid_sample_with_gradients():
 
 def test_fine_transformer_chunks_change_nothing():
     torch.manual_seed(0)
-    transformer = FineTransformer().eval()
+    transformer = LocalFeatureTransformer().eval()
     count = 2 * WINDOW_CHUNK + 5
     feat0, feat1 = torch.randn(count, 25, 128), torch.randn(count, 25, 128)
     with torch.no_grad():

@@ -95,7 +95,7 @@ def test_register_makes_hloc_load_the_scenes_matcher(fake_hloc):
     from scenes_hloc import match_dense, register_with_hloc
 
     added = register_with_hloc()
-    assert {"scenes", "scenes_aachen", "scenes_aspanformer_outdoor", "matchformer_lite_aachen"} <= set(added)
+    assert {"scenes", "scenes_aachen", "scenes_aspanformer_outdoor", "matchformer_lite_sea_aachen", "scenes_loftr_outdoor_aachen"} <= set(added)
     assert register_with_hloc() == added  # idempotent
     import hloc.match_dense
     import hloc.matchers

@@ -14,6 +14,7 @@ from scenes_hloc.geometry import epipolar_line_distance
 from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.h5 import write_raw_matches
 from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.io.supervision import read_supervision
 from scenes_hloc.training import bootstrap
 
 
@@ -43,8 +44,8 @@ def test_bootstrap_estimates_consistent_fundamentals_and_resumes(indoor_320, tmp
     output = tmp_path / "supervision.h5"
     conf = {"min_matches": 30, "min_inliers": 20, "ransac_threshold": 1.0}
     bootstrap.main(conf, "sift", indoor_320 / "images", pairs_file, output)
-    supervision = bootstrap.read_supervision(output)
-    everything = bootstrap.read_supervision(output, accepted_only=False)
+    supervision = read_supervision(output)
+    everything = read_supervision(output, accepted_only=False)
     assert len(everything) == len(parse_pairs(pairs_file))
     assert len(supervision) >= len(everything) // 2
     images = posed_images(read_model(indoor_320 / "sparse"))
@@ -58,8 +59,8 @@ def test_bootstrap_estimates_consistent_fundamentals_and_resumes(indoor_320, tmp
     assert output.stat().st_mtime_ns == modified
     strict = tmp_path / "strict.h5"
     bootstrap.main({**conf, "min_inliers": 10 ** 6}, "sift", indoor_320 / "images", pairs_file, strict)
-    assert bootstrap.read_supervision(strict) == {}
-    assert len(bootstrap.read_supervision(strict, accepted_only=False)) == len(everything)
+    assert read_supervision(strict) == {}
+    assert len(read_supervision(strict, accepted_only=False)) == len(everything)
 
 
 def test_pair_dataset_supervision_is_consistent_after_resizing(indoor_320, tmp_path):
@@ -106,7 +107,7 @@ def test_bootstrap_dataset_uses_accepted_pairs_in_either_orientation(indoor_320,
     from scenes_hloc.io.pairs import write_pairs
     write_pairs(tmp_path / "pairs.txt", pairs)
     bootstrap.main({"min_matches": 30}, "sift", indoor_320 / "images", tmp_path / "pairs.txt", tmp_path / "s.h5")
-    accepted = bootstrap.read_supervision(tmp_path / "s.h5")
+    accepted = read_supervision(tmp_path / "s.h5")
     reversed_pairs = [(b, a) for a, b in pairs]
     dataset = PairDataset(indoor_320 / "images", reversed_pairs, "bootstrap", bootstrap=tmp_path / "s.h5",
                           image_size=[320, 240])
@@ -126,6 +127,6 @@ def test_bootstrap_shards_over_torchrun_ranks(indoor_320, tmp_path):
                     "-m", "scenes_hloc.cli", "bootstrap", "--conf", "sift", "--images", str(indoor_320 / "images"),
                     "--pairs", str(indoor_320 / "pairs-train.txt"), "--output", str(output), "--min-matches", "30"],
                    check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=300)
-    everything = bootstrap.read_supervision(output, accepted_only=False)
+    everything = read_supervision(output, accepted_only=False)
     assert len(everything) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".lock") == ["sharded.h5"]  # shards merged

@@ -10,6 +10,7 @@ import torch
 from scenes_hloc.config import ConfigError
 from scenes_hloc.data.pairs_dataset import PairDataset
 from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.io.supervision import read_supervision
 from scenes_hloc.models import PACKAGED_WEIGHTS, get_conf, load_model
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.training import trainer
@@ -249,7 +250,7 @@ def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_mode
     trainer.main(conf)
     refreshed = output / "bootstrap-0-step000002.h5"
     assert refreshed.exists()
-    assert len(bootstrap.read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
+    assert len(read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
     # one checkpoint per step, the boundary's included (it used to be written again after the refresh)
     assert [r["step"] for r in _log(output) if r["kind"] == "checkpoint"] == [2, 4]
     # the round's file follows from the step: a run resumed after the boundary trains on it, unchanged

@@ -87,7 +87,7 @@ class PairDataset(torch.utils.data.Dataset):
         if supervision == "depth" and self.depth_root is None:
             raise ValueError("Supervision 'depth' needs depth_root (the folder holding depth/).")
         if supervision == "bootstrap":
-            from ..training.bootstrap import read_supervision
+            from ..io.supervision import read_supervision
             if bootstrap is None:
                 raise ValueError("Supervision 'bootstrap' needs the supervision h5 of `scenes-hloc bootstrap`.")
             fundamentals = read_supervision(bootstrap)

@@ -104,15 +104,54 @@ def read_keypoints(path, name):
     return keypoints.astype(np.float32)
 
 
+def delete_pair(hfile, name0, name1):
+    """Remove every stored orientation of a pair (nested and old flat keys)."""
+    for key in (names_to_pair(name0, name1), names_to_pair(name1, name0),
+                names_to_pair_old(name0, name1), names_to_pair_old(name1, name0)):
+        if key in hfile:
+            del hfile[key]
+
+
+def write_dense_matches(hfile, name0, name1, keypoints0, keypoints1, scores):
+    """A pair's raw dense matches (keypoints0 / keypoints1 [M, 2], scores [M], before quantisation) as a new
+    group under the nested key, replacing any stored orientation."""
+    delete_pair(hfile, name0, name1)
+    group = hfile.create_group(names_to_pair(name0, name1))
+    for key, value in (("keypoints0", keypoints0), ("keypoints1", keypoints1), ("scores", scores)):
+        group.create_dataset(key, data=np.asarray(value, dtype=np.float32))
+
+
+def read_dense_matches(hfile, name0, name1):
+    """((keypoints0, keypoints1) [M, 2], scores [M]) of a pair's raw dense matches, in the asked orientation."""
+    key, reverse = find_pair(hfile, name0, name1)
+    group = hfile[key]
+    for dataset in ("keypoints0", "keypoints1", "scores"):
+        if dataset not in group:
+            raise KeyError(f"{hfile.filename}: pair '{key}' has no raw dense matches ('{dataset}').")
+    kpts0, kpts1 = group["keypoints0"][()].astype(np.float32), group["keypoints1"][()].astype(np.float32)
+    return (kpts1, kpts0) if reverse else (kpts0, kpts1), group["scores"][()].astype(np.float32)
+
+
+def add_matches(hfile, name0, name1, indices, scores, num_keypoints):
+    """Set matches0 / matching_scores0 of a pair already stored (its raw dense matches), in the stored
+    orientation: indices [M, 2] into the keypoints of name0 / name1, num_keypoints {name: count}."""
+    key, reverse = find_pair(hfile, name0, name1)
+    if reverse:
+        indices, name0 = np.asarray(indices)[:, ::-1], name1
+    matches0, scores0 = matches_from_indices(indices, scores, num_keypoints[name0])
+    group = hfile[key]
+    for dataset, value in (("matches0", matches0), ("matching_scores0", scores0)):
+        if dataset in group:
+            del group[dataset]
+        group.create_dataset(dataset, data=value)
+
+
 def write_matches(hfile, name0, name1, matches0, matching_scores0, **dense):
     """Write a pair's group under the current nested key, replacing any stored orientation.
 
     ``dense`` may carry keypoints0 / keypoints1 / scores, the raw dense matches.
     """
-    for key in (names_to_pair(name0, name1), names_to_pair(name1, name0),
-                names_to_pair_old(name0, name1), names_to_pair_old(name1, name0)):
-        if key in hfile:
-            del hfile[key]
+    delete_pair(hfile, name0, name1)
     matches0 = np.asarray(matches0)
     if matches0.dtype.kind != "i":
         raise TypeError(f"matches0 of pair ({name0}, {name1}) must be a signed integer array, got {matches0.dtype}.")

@@ -13,24 +13,26 @@ Size rules of the network: H and W multiples of 32; per image the coarsest-level
 resizes and pads any image to such a size.
 """
 
+import sys
+
 import torch
 import torch.nn as nn
 
-from ..config import merge
-from .aspanformer_backbone import PositionEncodingSine, ResNetFPN_8_2
+from ..losses import aspan_flow
 from .aspanformer_coarse import CoarseFlowTransformer
-from .aspanformer_fine import FineTransformer
 from .checkpoint import load_weights
 from .coarse_matching import CoarseMatching
 from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
-from .matchformer import inside, to_grayscale, to_original
-from .wrapper import check_conf, precision_context
+from .loftr_transformer import LocalFeatureTransformer
+from .resnet_fpn import PositionEncodingSine, ResNetFPN_8_2
+from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork
 
 ARCH = "aspanformer"
+FAMILY = "ASpanFormer"
 DRIVE_HINT = "weights_aspanformer.tar (Google-Drive link in the ml-aspanformer README, github.com/apple/ml-aspanformer)"
 SIZE_MULTIPLE = 32
-COARSE_STRIDE = 8
+COARSE_STRIDE = LoFTRFamilyNetwork.coarse_stride
 # the official loader drops these constants from the file; BatchNorm counters are not needed for inference
 CONSTANT_KEYS = ("sample_offset",)
 OPTIONAL_KEYS = ("num_batches_tracked",)
@@ -41,6 +43,10 @@ VARIANTS = {
     "outdoor": {"file": "outdoor.ckpt", "coarsest_level": [36, 36], "train_res": [832, 832],
                 "test_res": [1152, 1152], "border_rm": 2},
 }
+# registry confs (weights: pass the official file or a fine-tuned checkpoint)
+CONFS = {f"aspanformer_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
+                                    "preprocessing": {"grayscale": True, "resize_max": 1024}}
+         for variant in VARIANTS}
 
 
 def network_config(variant, thr=0.2, border_rm=None):
@@ -91,11 +97,11 @@ def build_network(variant, weights=None, match_threshold=0.2, border_rm=None, co
     return network, header
 
 
-class ASpanFormer(nn.Module):
+class ASpanFormer(LoFTRFamilyNetwork):
     """The network; state-dict keys equal the official ones without ``matcher.``."""
 
     def __init__(self, config):
-        super().__init__()
+        super().__init__(fine_stride=2, window=config["fine_preprocess"]["window_size"])
         self.config = config
         self.coarsest_level = config["coarsest_level"]
         self.backbone = ResNetFPN_8_2(config["backbone"])
@@ -103,7 +109,7 @@ class ASpanFormer(nn.Module):
         self.loftr_coarse = CoarseFlowTransformer(config["coarse_transformer"])
         self.coarse_matching = CoarseMatching(config["coarse"])
         self.fine_preprocess = FinePreprocess(config["fine_preprocess"])
-        self.loftr_fine = FineTransformer(config["fine_transformer"])
+        self.loftr_fine = LocalFeatureTransformer(config["fine_transformer"])
         self.fine_matching = FineMatching()
 
     def size_problem(self, height, width):
@@ -154,6 +160,11 @@ class ASpanFormer(nn.Module):
         self.fine_matching(windows0, windows1, data)
         return data
 
+    def auxiliary_loss(self, data, coarse_pairs, loss_conf):
+        """ASpanFormer's flow loss: its flow predictions must point along the supervised coarse pairs."""
+        flows = [flow.float() for flow in data["predict_flow"]]
+        return {"flow": aspan_flow.flow_loss({**data, "predict_flow": flows}, loss_conf["flow_weight"], coarse_pairs)}
+
 
 def missing_weights_message(variant):
     file = VARIANTS[variant]["file"] if variant in VARIANTS else "<variant>.ckpt"
@@ -197,51 +208,27 @@ def fit_to_network(image, coarsest_level):
     return nn.functional.pad(image, (0, padded_w - new_w, 0, padded_h - new_h)), mask, scale
 
 
-class Matcher(nn.Module):
+class Matcher(DetectorFreeMatcher):
     """hloc dense-matcher contract for any two image sizes (see scenes_hloc.models)."""
 
-    default_conf = {
-        "name": ARCH,
-        "variant": "indoor",
-        "weights": None,          # official indoor.ckpt / outdoor.ckpt or a scenes_hloc checkpoint of the variant
-        "match_threshold": 0.2,
-        "border_rm": None,        # None: the variant's test config (indoor 0, outdoor 2)
-        "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
-    }
+    architecture = sys.modules[__name__]
+    default_conf = {**DetectorFreeMatcher.default_conf, "name": ARCH, "variant": "indoor"}
 
     def __init__(self, conf):
-        super().__init__()
-        self.conf = conf = merge(self.default_conf, conf, source="aspanformer model conf")
-        check_conf(conf, "ASpanFormer", VARIANTS, missing_weights_message)
-        variant = conf["variant"]
-        self.net, self.checkpoint_header = build_network(variant, conf["weights"], conf["match_threshold"],
-                                                         conf["border_rm"])
+        super().__init__(conf)
         # oneDNN convolutions are fastest on channels-last tensors (same math, other memory order)
-        self.net.eval().to(memory_format=torch.channels_last)
+        self.net.to(memory_format=torch.channels_last)
 
-    @torch.inference_mode()
-    def forward(self, data):
-        """data: image0 [1, C, H0, W0], image1 [1, C, H1, W1], float in [0, 1].
-
-        Returns keypoints0 [M, 2] (sub-pixel refined), keypoints1 [M, 2] in each image's pixels (origin at
-        the top-left pixel's centre) and scores [M]. Matches whose points fall outside their image
-        (refinement can leave it at the border, padding can hold some) are dropped.
-        """
-        # the network refines its image1, the contract's image0: swap on the way in and out
-        images = [to_grayscale(data["image1"]), to_grayscale(data["image0"])]
-        sizes = [tuple(image.shape[2:]) for image in images]
+    def fit(self, image0, image1):
+        """Each image to a size the network takes (``fit_to_network``); coarse masks for both when either
+        was padded."""
         level = self.net.coarsest_level
-        (image0, mask0, scale0), (image1, mask1, scale1) = (fit_to_network(image, level) for image in images)
+        (image0, mask0, scale0), (image1, mask1, scale1) = (fit_to_network(image, level) for image in (image0, image1))
         net_input = {"image0": image0, "image1": image1}
         if mask0 is not None or mask1 is not None:
             net_input["mask0"] = mask0 if mask0 is not None else full_mask(image0)
             net_input["mask1"] = mask1 if mask1 is not None else full_mask(image1)
-        with precision_context(self.conf["precision"], image0.device):
-            out = self.net(net_input)
-        refined = to_original(out["mkpts1_f"].float(), scale1)
-        other = to_original(out["mkpts0_f"].float(), scale0)
-        keep = inside(refined, *sizes[1]) & inside(other, *sizes[0])
-        return {"keypoints0": refined[keep], "keypoints1": other[keep], "scores": out["mconf"][keep]}
+        return net_input, (scale0, scale1)
 
 
 def full_mask(image):

@@ -10,19 +10,19 @@ Variants (official checkpoints, from the Google-Drive folder linked in the Match
 | large_sea | indoor-large-SEA.ckpt   | 2    | SEA       | 256 ch @1/8, 128 @1/2 |
 """
 
+import sys
+
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
 
 from .checkpoint import load_weights
 from .coarse_matching import CoarseMatching
-from ..config import merge
 from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .matchformer_backbone import MatchFormerBackbone
-from .wrapper import check_conf, precision_context
+from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple, pad_to
 
 ARCH = "matchformer"
+FAMILY = "MatchFormer"
 DRIVE_HINT = "the Google-Drive folder linked in the MatchFormer README (github.com/jamycheung/MatchFormer)"
 
 VARIANTS = {
@@ -39,6 +39,10 @@ VARIANTS = {
                 "sr_ratios": [1, 1, 1, 1], "embed_dims": [64, 128, 192, 256]},
 }
 OFFICIAL_EMBED_DIMS = [128, 192, 256, 512]
+# registry confs of the official variants (weights: pass the official file or a fine-tuned checkpoint)
+CONFS = {f"matchformer_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
+                                    "preprocessing": {"grayscale": True, "resize_max": 1024}}
+         for variant, spec in VARIANTS.items() if spec["file"]}
 
 
 def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
@@ -58,31 +62,29 @@ def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
     }
 
 
-def build_network(variant, weights=None, match_threshold=0.2, border_rm=0, tile_tokens=4096, coarse=None):
+def build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None, tile_tokens=4096):
     """(network, checkpoint header or None): the raw network of a variant, its coarse-matching config
-    updated by ``coarse`` (training options), with the checkpoint ``weights`` loaded (None: random init)."""
-    config = network_config(variant, match_threshold, border_rm, tile_tokens)
+    updated by ``coarse`` (training options), with the checkpoint ``weights`` loaded (None: random init).
+    ``border_rm`` None: the README configs' 0."""
+    config = network_config(variant, match_threshold, border_rm or 0, tile_tokens)
     config["coarse"].update(coarse or {})
     network = MatchFormer(config)
     header = load_weights(network, weights, ARCH, variant, candidates=variant_shapes()) if weights else None
     return network, header
 
 
-class MatchFormer(nn.Module):
+class MatchFormer(LoFTRFamilyNetwork):
     """The network; state-dict keys equal the official ones without ``matcher.``."""
 
     def __init__(self, config):
-        super().__init__()
+        # the fine level is the stem's resolution (1/4 or 1/2)
+        super().__init__(fine_stride=config["backbone"]["stem_stride"],
+                         window=config["fine_preprocess"]["window_size"])
         self.config = config
         self.backbone = MatchFormerBackbone(config["backbone"])
         self.coarse_matching = CoarseMatching(config["coarse"])
         self.fine_preprocess = FinePreprocess(config["fine_preprocess"])
         self.fine_matching = FineMatching()
-
-    @staticmethod
-    def size_problem(height, width):
-        """Why the network cannot take an (height, width) image, or None."""
-        return "H and W must be multiples of 8" if height % 8 or width % 8 else None
 
     def forward(self, data):
         """data: image0, image1 [N, 1, H, W] in [0, 1], equal sizes, multiples of 8; optional coarse
@@ -134,98 +136,30 @@ def missing_weights_message(variant):
             f"Nothing is downloaded automatically.")
 
 
-def to_grayscale(image):
-    """[N, C, H, W] -> [N, 1, H, W] (ITU-R 601 luma for RGB, as OpenCV's grayscale decode)."""
-    if image.shape[1] == 1:
-        return image
-    weights = image.new_tensor([0.299, 0.587, 0.114])[None, :, None, None]
-    return (image * weights).sum(1, keepdim=True)
-
-
-def fit_to_multiple(image, multiple=8, min_long_side=None):
-    """Resize [N, 1, H, W] to multiples of ``multiple``: down (area filter) if needed, or first up
-    (bilinear) so that the long side is at least ``min_long_side`` when that is given.
-
-    Returns (image, (sx, sy)) with s = original size / new size per axis.
-    """
-    height, width = image.shape[2:]
-    factor = max(1.0, (min_long_side or 0) / max(height, width))
-    new_h = max(multiple, round(height * factor) // multiple * multiple)
-    new_w = max(multiple, round(width * factor) // multiple * multiple)
-    if (new_h, new_w) == (height, width):
-        return image, (1.0, 1.0)
-    resized = F.interpolate(image, size=(new_h, new_w), mode="bilinear" if factor > 1 else "area")
-    return resized, (width / new_w, height / new_h)
-
-
-def pad_to(image, height, width):
-    """Zero-pad [N, 1, h, w] bottom/right to (height, width); returns (image, coarse mask [N, H/8, W/8])."""
-    n, _, h, w = image.shape
-    padded = F.pad(image, (0, width - w, 0, height - h))
-    mask = torch.zeros(n, height // 8, width // 8, dtype=torch.bool, device=image.device)
-    mask[:, :h // 8, :w // 8] = True
-    return padded, mask
-
-
-def to_original(points, scale):
-    """Pixel-centre rescaling from the resized image back to the original one."""
-    if scale == (1.0, 1.0):
-        return points
-    return (points + 0.5) * points.new_tensor(scale) - 0.5
-
-
-def inside(points, height, width):
-    return ((points >= -0.5) & (points <= points.new_tensor([width - 0.5, height - 0.5]))).all(1)
-
-
-class Matcher(nn.Module):
+class Matcher(DetectorFreeMatcher):
     """hloc dense-matcher contract for any two image sizes (see scenes_hloc.models)."""
 
+    architecture = sys.modules[__name__]
     default_conf = {
+        **DetectorFreeMatcher.default_conf,
         "name": ARCH,
         "variant": "lite_la",
-        "weights": None,          # official .ckpt or scenes_hloc checkpoint of the variant
-        "match_threshold": 0.2,
-        "border_rm": 0,
-        "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
         "tile_tokens": 4096,      # speed knob of the backbone
         # upscale (bilinear) images whose long side is shorter than this, None or 0 = never: a lite-layout
         # network refines on a 1/4-resolution lattice, 4 px apart at the input size; run at three times
         # its render size, the shipped base's matches land on a 4/3 px lattice of the original image
         "min_long_side": None,
     }
+    network_options = ("tile_tokens",)
 
-    def __init__(self, conf):
-        super().__init__()
-        self.conf = conf = merge(self.default_conf, conf, source="matchformer model conf")
-        check_conf(conf, "MatchFormer", VARIANTS, missing_weights_message)
-        variant = conf["variant"]
-        self.net, self.checkpoint_header = build_network(variant, conf["weights"], conf["match_threshold"],
-                                                         conf["border_rm"], conf["tile_tokens"])
-        self.net.eval()
-
-    @torch.inference_mode()
-    def forward(self, data):
-        """data: image0 [1, C, H0, W0], image1 [1, C, H1, W1], float in [0, 1].
-
-        Returns keypoints0 [M, 2] (sub-pixel refined), keypoints1 [M, 2] in each image's pixels
-        (origin at the top-left pixel's centre) and scores [M]. Matches whose points fall outside
-        their image (refinement can leave it at the border) are dropped.
-        """
-        # the network refines its image1, the contract's image0: swap on the way in and out
-        images = [to_grayscale(data["image1"]), to_grayscale(data["image0"])]
-        sizes = [tuple(image.shape[2:]) for image in images]
-        fitted = [fit_to_multiple(image, min_long_side=self.conf["min_long_side"]) for image in images]
+    def fit(self, image0, image1):
+        """Both images to multiples of 8 (upscaled to ``min_long_side``), zero-padded to a common size (the
+        network takes equal sizes), with coarse padding masks when either was padded."""
+        fitted = [fit_to_multiple(image, min_long_side=self.conf["min_long_side"]) for image in (image0, image1)]
         height = max(image.shape[2] for image, _ in fitted)
         width = max(image.shape[3] for image, _ in fitted)
-        net_input = {}
         padded = [pad_to(image, height, width) for image, _ in fitted]
-        net_input["image0"], net_input["image1"] = padded[0][0], padded[1][0]
+        net_input = {"image0": padded[0][0], "image1": padded[1][0]}
         if any(image.shape[2:] != (height, width) for image, _ in fitted):
             net_input["mask0"], net_input["mask1"] = padded[0][1], padded[1][1]
-        with precision_context(self.conf["precision"], net_input["image0"].device):
-            out = self.net(net_input)
-        refined = to_original(out["mkpts1_f"].float(), fitted[1][1])
-        other = to_original(out["mkpts0_f"].float(), fitted[0][1])
-        keep = inside(refined, *sizes[1]) & inside(other, *sizes[0])
-        return {"keypoints0": refined[keep], "keypoints1": other[keep], "scores": out["mconf"][keep]}
+        return net_input, (fitted[0][1], fitted[1][1])

@@ -1,10 +1,21 @@
-"""What the hloc-contract wrappers of the detector-free networks share: conf checks and precision modes."""
+"""The contract every detector-free architecture follows, and what its wrappers share.
+
+An architecture module (``matchformer``, ``aspanformer``, ``loftr``; listed once in ``scenes_hloc.models``)
+exports ``ARCH`` (its model name), ``FAMILY`` (its display name), ``VARIANTS``, ``CONFS`` (its registry confs),
+``build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None, **options)`` ->
+(network, checkpoint header) and ``missing_weights_message(variant)``, and a ``Matcher`` subclass of
+``DetectorFreeMatcher``. Its network subclasses ``LoFTRFamilyNetwork``: the losses read what they need from
+it (coarse stride, fine window and reach, an optional extra loss) instead of knowing its internals.
+"""
 import contextlib
 import functools
 
 import torch
+import torch.nn as nn
+import torch.nn.functional as F
 
 from .. import logger
+from ..config import merge
 
 PRECISIONS = ("fp32", "bf16")  # exact (the official math) / fast (bfloat16 autocast)
 
@@ -48,3 +59,134 @@ def precision_context(precision, device):
     if precision == "bf16":
         return autocast(precision, device)
     return contextlib.nullcontext()
+
+
+class LoFTRFamilyNetwork(nn.Module):
+    """A LoFTR-style network: coarse matches at ``coarse_stride`` px, image1's points refined by the
+    expectation over a ``window`` x ``window`` patch of a fine map of ``fine_stride`` px.
+
+    forward(data) takes image0, image1 [N, 1, H, W] (optional coarse masks mask0, mask1 [N, Hc, Wc]) and adds
+    LoFTR's data-dict keys (conf_matrix, b_ids, i_ids, j_ids, m_bids, mkpts0_c, mkpts1_c, mconf, W, expec_f,
+    mkpts0_f, mkpts1_f, ...).
+    """
+
+    coarse_stride = 8
+
+    def __init__(self, fine_stride, window):
+        super().__init__()
+        self.fine_stride = fine_stride
+        self.window = window
+
+    @property
+    def fine_reach(self):
+        """How far (px) refinement may move a point from its coarse cell: the window's radius."""
+        return (self.window // 2) * self.fine_stride
+
+    def size_problem(self, height, width):
+        """Why the network cannot take an (height, width) image, or None."""
+        step = self.coarse_stride
+        return f"H and W must be multiples of {step}" if height % step or width % step else None
+
+    def auxiliary_loss(self, data, coarse_pairs, loss_conf):
+        """{term: loss} of the architecture's own extra supervision (none by default).
+
+        coarse_pairs: (b_ids, i_ids, j_ids) of the coarse cell pairs the batch supervises.
+        """
+        return {}
+
+
+def to_grayscale(image):
+    """[N, C, H, W] -> [N, 1, H, W] (ITU-R 601 luma for RGB, as OpenCV's grayscale decode)."""
+    if image.shape[1] == 1:
+        return image
+    weights = image.new_tensor([0.299, 0.587, 0.114])[None, :, None, None]
+    return (image * weights).sum(1, keepdim=True)
+
+
+def fit_to_multiple(image, multiple=8, min_long_side=None):
+    """Resize [N, 1, H, W] to multiples of ``multiple``: down (area filter) if needed, or first up
+    (bilinear) so that the long side is at least ``min_long_side`` when that is given.
+
+    Returns (image, (sx, sy)) with s = original size / new size per axis.
+    """
+    height, width = image.shape[2:]
+    factor = max(1.0, (min_long_side or 0) / max(height, width))
+    new_h = max(multiple, round(height * factor) // multiple * multiple)
+    new_w = max(multiple, round(width * factor) // multiple * multiple)
+    if (new_h, new_w) == (height, width):
+        return image, (1.0, 1.0)
+    resized = F.interpolate(image, size=(new_h, new_w), mode="bilinear" if factor > 1 else "area")
+    return resized, (width / new_w, height / new_h)
+
+
+def pad_to(image, height, width, stride=8):
+    """Zero-pad [N, 1, h, w] bottom/right to (height, width); returns (image, coarse mask [N, H/s, W/s])."""
+    n, _, h, w = image.shape
+    padded = F.pad(image, (0, width - w, 0, height - h))
+    mask = torch.zeros(n, height // stride, width // stride, dtype=torch.bool, device=image.device)
+    mask[:, :h // stride, :w // stride] = True
+    return padded, mask
+
+
+def to_original(points, scale):
+    """Pixel-centre rescaling from the resized image back to the original one."""
+    if scale == (1.0, 1.0):
+        return points
+    return (points + 0.5) * points.new_tensor(scale) - 0.5
+
+
+def inside(points, height, width):
+    return ((points >= -0.5) & (points <= points.new_tensor([width - 0.5, height - 0.5]))).all(1)
+
+
+class DetectorFreeMatcher(nn.Module):
+    """hloc dense-matcher contract for any two image sizes (see scenes_hloc.models) around a LoFTR-family
+    network: swap (the network refines its image1, the contract's image0), grayscale, fit to the network's
+    sizes, run in the conf's precision, rescale to the original pixels, drop points outside their image.
+
+    Subclasses set ``architecture`` (their module) and ``default_conf`` and implement ``fit``.
+    """
+
+    architecture = None
+    default_conf = {
+        "name": None,
+        "variant": None,
+        "weights": None,          # official checkpoint or scenes_hloc checkpoint of the variant
+        "match_threshold": 0.2,
+        "border_rm": None,        # None: the variant's
+        "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
+    }
+
+    def __init__(self, conf):
+        super().__init__()
+        arch = self.architecture
+        self.conf = conf = merge(self.default_conf, conf, source=f"{arch.ARCH} model conf")
+        check_conf(conf, arch.FAMILY, arch.VARIANTS, arch.missing_weights_message)
+        self.net, self.checkpoint_header = arch.build_network(
+            conf["variant"], conf["weights"], match_threshold=conf["match_threshold"], border_rm=conf["border_rm"],
+            **{key: conf[key] for key in self.network_options})
+        self.net.eval()
+
+    network_options = ()  # conf keys passed on to build_network
+
+    def fit(self, image0, image1):
+        """(network input dict, (scale0, scale1)) for grayscale [1, 1, H, W] images; scale = original / fitted."""
+        raise NotImplementedError
+
+    @torch.inference_mode()
+    def forward(self, data):
+        """data: image0 [1, C, H0, W0], image1 [1, C, H1, W1], float in [0, 1].
+
+        Returns keypoints0 [M, 2] (sub-pixel refined), keypoints1 [M, 2] in each image's pixels (origin at
+        the top-left pixel's centre) and scores [M]. Matches whose points fall outside their image
+        (refinement can leave it at the border, padding can hold some) are dropped.
+        """
+        images = [to_grayscale(data["image1"]), to_grayscale(data["image0"])]
+        sizes = [tuple(image.shape[2:]) for image in images]
+        net_input, (scale0, scale1) = self.fit(*images)
+        with precision_context(self.conf["precision"], net_input["image0"].device):
+            out = self.net(net_input)
+        refined = to_original(out["mkpts1_f"].float(), scale1)
+        other = to_original(out["mkpts0_f"].float(), scale0)
+        keep = inside(refined, *sizes[1]) & inside(other, *sizes[0])
+        return {"keypoints0": refined[keep], "keypoints1": other[keep], "scores": out["mconf"][keep]}

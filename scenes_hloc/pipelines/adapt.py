@@ -42,6 +42,7 @@ from ..geometry import fundamental_from_pose
 from ..io import atomic_write, exclusive
 from ..io.colmap import posed_images, read_model
 from ..io.pairs import parse_pairs, unique_unordered, write_pairs
+from ..io.supervision import read_supervision, write_supervision
 from ..matching import match_image_pair, read_image
 from ..models import get_conf, load_model
 from ..models.checkpoint import read_checkpoint
@@ -129,7 +130,7 @@ def pose_supervision(model, pairs, output):
                                                                        T[:3, :3], T[:3, 3]))).numpy()
             results[(name0, name1)] = (F / np.linalg.norm(F), 0, 0, True)
     with atomic_write(output) as tmp:
-        bootstrap.write_supervision(tmp, results)
+        write_supervision(tmp, results)
     return output
 
 
@@ -151,7 +152,7 @@ def supervise(conf, image_dir, pairs, output, teacher, model=None, device=None):
         distributed.barrier()
     else:
         bootstrap.main(conf["bootstrap"], teacher_matcher(teacher), image_dir, pairs, output, device=device)
-    return bootstrap.read_supervision(output)
+    return read_supervision(output)
 
 
 def finetune_config(conf, output, image_dir, image_size, update):

@@ -2,24 +2,22 @@
 
 For every pair of an unposed collection, the base matcher's matches go through OpenCV's F
 RANSAC; a pair is accepted as supervision with at least ``min_matches`` matches and
-``min_inliers`` inliers (paper: 100 and 20). The supervision h5 holds one group per pair key
-(``io.h5.names_to_pair``) with ``F`` [3, 3] float64 (x1ᵀ F x0 = 0 in original-image pixels,
-hloc convention) and attributes ``num_matches``, ``num_inliers``, ``accepted``. Rejected pairs
-are stored too, so a resumed run skips them. Under torchrun each rank matches its share of the
+``min_inliers`` inliers (paper: 100 and 20). The supervision h5 (format: ``io.supervision``) stores
+rejected pairs too, so a resumed run skips them. Under torchrun each rank matches its share of the
 pairs into its own shard file; rank 0 merges the shards.
 """
 import contextlib
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from .. import logger
 from ..config import check_number
 from ..io import exclusive
-from ..io.h5 import names_to_pair, open_h5, write_h5
+from ..io.h5 import names_to_pair
+from ..io.supervision import merge_supervision, stored_pair_keys, write_supervision
 from ..io.pairs import parse_pairs, unique_unordered
 from ..matching import match_image_pair, read_image
 from ..models import get_conf, load_model
@@ -45,57 +43,6 @@ def estimate_fundamental(kpts0, kpts1, threshold=0.5, confidence=0.99999):
     return F, int(mask.sum())
 
 
-def read_supervision(path, accepted_only=True):
-    """{(name0, name1): F [3, 3]} from a supervision file (pair names from the group attributes)."""
-    supervision = {}
-    with open_h5(path) as hfile:
-        for key0 in hfile:
-            for key1 in hfile[key0]:
-                group = hfile[key0][key1]
-                if accepted_only and not group.attrs["accepted"]:
-                    continue
-                supervision[(group.attrs["name0"], group.attrs["name1"])] = group["F"][()]
-    return supervision
-
-
-def _done_pairs(path):
-    if not Path(path).exists():
-        return set()
-    with h5py.File(path, "r") as hfile:
-        return {f"{k0}/{k1}" for k0 in hfile for k1 in hfile[k0]}
-
-
-def write_supervision(path, results):
-    """Add (or replace) pairs in a supervision h5: results {(name0, name1): (F or None, num_matches, num_inliers,
-    accepted)}, emptied once written."""
-    with write_h5(path) as hfile:
-        for (name0, name1), (F, num_matches, num_inliers, accepted) in results.items():
-            key = names_to_pair(name0, name1)
-            if key in hfile:
-                del hfile[key]
-            group = hfile.create_group(key)
-            group.create_dataset("F", data=np.zeros((3, 3)) if F is None else F.astype(np.float64))
-            group.attrs.update({"name0": name0, "name1": name1, "num_matches": num_matches,
-                                "num_inliers": num_inliers, "accepted": accepted})
-    results.clear()
-
-
-def _merge(output, shards):
-    if not shards:
-        return
-    with write_h5(output) as merged:
-        for shard in shards:
-            with h5py.File(shard, "r") as part:
-                for key0 in part:
-                    for key1 in part[key0]:
-                        key = f"{key0}/{key1}"
-                        if key in merged:
-                            del merged[key]
-                        part.copy(part[key], merged.require_group(key0), name=key1)
-    for shard in shards:
-        shard.unlink(missing_ok=True)
-
-
 def main(conf, matcher_conf, image_dir, pairs, output, weights=None, device=None):
     """Write (or complete) the supervision file ``output`` for ``pairs``; returns its path.
 
@@ -116,10 +63,10 @@ def main(conf, matcher_conf, image_dir, pairs, output, weights=None, device=None
 
 def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, rank, world_size, device):
     if distributed.is_main():  # shards left by a crashed run, whatever its world size
-        _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))
+        merge_supervision(output, sorted(output.parent.glob(f"{output.name}.rank*")))
     distributed.barrier()
     shard = output.with_name(f"{output.name}.rank{rank}")
-    done = _done_pairs(output)
+    done = stored_pair_keys(output)
     todo = [p for p in unique_unordered(parse_pairs(pairs)) if names_to_pair(*p) not in done][rank::world_size]
     matcher_conf = get_conf(matcher_conf, weights=weights)
     model = load_model(matcher_conf["model"], device) if todo else None
@@ -140,7 +87,7 @@ def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, rank, worl
         write_supervision(shard, results)
     distributed.barrier()
     if distributed.is_main():
-        _merge(output, sorted(output.parent.glob(f"{output.name}.rank*")))
+        merge_supervision(output, sorted(output.parent.glob(f"{output.name}.rank*")))
         logger.info("Bootstrap: %d new pairs on rank 0 (%d accepted); supervision in %s", len(todo), accepted, output)
     distributed.barrier()
     return output

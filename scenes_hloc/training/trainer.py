@@ -33,8 +33,9 @@ from .. import logger
 from ..data.pairs_dataset import SUPERVISIONS, PairDataset
 from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
+from ..io.supervision import read_supervision
 from ..losses import aspan_flow, correspondence, epipolar
-from ..models import aspanformer, get_conf, matchformer
+from ..models import ARCHITECTURES, architecture, get_conf
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..models.wrapper import autocast as precision_autocast
 from ..viz import plot_curves
@@ -231,21 +232,17 @@ class MixtureBatches(torch.utils.data.Sampler):
         return self.stop - self.start
 
 
-# the architectures the trainer builds: module with ARCH, build_network(variant, weights, ...)
-TRAINABLE = {matchformer.ARCH: matchformer, aspanformer.ARCH: aspanformer}
-
-
 def build_network(conf):
     """(raw network, arch, variant) of the conf's matcher, with the base weights if given."""
     matcher = get_conf(conf["model"]["conf"])["model"]
-    if matcher["name"] not in TRAINABLE:
+    if matcher["name"] not in ARCHITECTURES:
         raise config_io.ConfigError(f"model.conf '{conf['model']['conf']}' is a {matcher['name']} conf; the trainer "
-                                    f"trains {' and '.join(TRAINABLE)} confs.")
+                                    f"trains the detector-free architectures' confs ({', '.join(ARCHITECTURES)}).")
     coarse = {"train_pad_num_gt_min": conf["model"]["train_pad_num_gt_min"]}
     if conf["model"]["train_coarse_percent"] is not None:
         coarse["train_coarse_percent"] = conf["model"]["train_coarse_percent"]
     options = {key: matcher[key] for key in ("match_threshold", "border_rm") if key in matcher}
-    network, _ = TRAINABLE[matcher["name"]].build_network(matcher["variant"], conf["model"]["weights"],
+    network, _ = architecture(matcher["name"]).build_network(matcher["variant"], conf["model"]["weights"],
                                                           coarse=coarse, **options)
     return network, matcher["name"], matcher["variant"]
 
@@ -283,10 +280,10 @@ def coarse_masks(batch, hw_c):
             for k in ("mask0", "mask1")]
 
 
-def network_inputs(batch):
+def network_inputs(batch, coarse_stride):
     """(the network's data dict: images and coarse padding masks, coarse grid size) of a batch."""
     data = {"image0": batch["image0"], "image1": batch["image1"]}
-    hw_c = (batch["image0"].shape[2] // 8, batch["image0"].shape[3] // 8)
+    hw_c = (batch["image0"].shape[2] // coarse_stride, batch["image0"].shape[3] // coarse_stride)
     masks = coarse_masks(batch, hw_c)
     if masks is not None:
         data["mask0"], data["mask1"] = masks
@@ -301,7 +298,7 @@ def batchnorm_layers(network):
 def batchnorm_step(network, batch, autocast, world_size):
     """The BatchNorm-only control: one train-mode forward without gradients (running statistics move,
     weights do not); under torchrun the ranks' statistics are averaged so that they stay one model."""
-    data, _ = network_inputs(batch)
+    data, _ = network_inputs(batch, network.coarse_stride)
     with autocast:
         network(data)
     if world_size > 1:
@@ -315,9 +312,11 @@ def batchnorm_step(network, batch, autocast, world_size):
 def training_loss(network, batch, loss_conf, autocast):
     """Forward one batch (under ``autocast``) and return (loss, {term: value}) for its mix of supervisions.
 
-    The losses themselves run in float32: the epipolar distances need the precision.
+    The losses themselves run in float32: the epipolar distances need the precision. What the losses need
+    of the architecture (coarse stride, fine reach, its own extra loss) comes from ``network``'s contract
+    (``models.wrapper.LoFTRFamilyNetwork``).
     """
-    data, hw_c = network_inputs(batch)
+    data, hw_c = network_inputs(batch, network.coarse_stride)
     has_depth = batch["has_depth"].bool()
     if has_depth.any():
         depth_data = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "has_depth")}
@@ -328,7 +327,7 @@ def training_loss(network, batch, loss_conf, autocast):
         network(data)
 
     terms, total = {}, 0.0
-    flow_pairs = []  # ASpanFormer: coarse pairs its flow predictions must point along
+    supervised_pairs = []  # the coarse cell pairs the batch supervises (for the architecture's own loss)
     epipolar_rows = batch["epipolar"].bool()
     if epipolar_rows.any():
         cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
@@ -340,24 +339,22 @@ def training_loss(network, batch, loss_conf, autocast):
         target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
         rows &= epipolar_rows[:, None]
         coarse = epipolar.coarse_epipolar_loss(data["conf_matrix"], target, rows, loss_conf)
-        flow_pairs.append((target & rows[..., None]).nonzero(as_tuple=True))
+        supervised_pairs.append((target & rows[..., None]).nonzero(as_tuple=True))
         predicted = epipolar_rows[data["m_bids"]]
-        reach = (data["W"] // 2) * batch["image1"].shape[2] / data["hw1_f"][0]  # fine window radius (px)
         fine = epipolar.fine_epipolar_loss(data["mkpts0_f"][predicted], data["mkpts1_f"][predicted], Fm,
-                                           data["m_bids"][predicted], loss_conf, data["mkpts1_c"][predicted], reach)
+                                           data["m_bids"][predicted], loss_conf, data["mkpts1_c"][predicted],
+                                           network.fine_reach)
         total = total + epipolar.combine(coarse, fine, loss_conf["lambda"])
         terms.update(coarse_epipolar=coarse.detach(), fine_epipolar=fine.detach())
     if has_depth.any():
         depth_loss, depth_terms = correspondence.total_loss(data, loss_conf["correspondence"])
         total = total + depth_loss
         terms.update(depth_terms)
-        flow_pairs.append((data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"]))
-    if "predict_flow" in data:
-        pairs = [torch.cat(ids) for ids in zip(*flow_pairs)] if flow_pairs else [data["b_ids"][:0]] * 3
-        flow = aspan_flow.flow_loss({**data, "predict_flow": [f.float() for f in data["predict_flow"]]},
-                                    loss_conf["flow_weight"], pairs)
-        total = total + flow
-        terms["flow"] = flow.detach()
+        supervised_pairs.append((data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"]))
+    pairs = [torch.cat(ids) for ids in zip(*supervised_pairs)] if supervised_pairs else [data["b_ids"][:0]] * 3
+    for name, value in network.auxiliary_loss(data, pairs, loss_conf).items():
+        total = total + value
+        terms[name] = value.detach()
     terms["matches"] = torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))
     return total, terms
 
@@ -426,7 +423,7 @@ def evaluate_checkpoint(conf, checkpoint, step, output):
         write_pairs(pairs_file, parse_pairs(root / spec["pairs"])[:spec["max_pairs"]])
     scores = output / "eval" / f"step{step:06d}.json"
     if spec["supervision"] == "bootstrap":
-        reference = bootstrap.read_supervision(root / spec["bootstrap"])
+        reference = read_supervision(root / spec["bootstrap"])
         fundamentals = {pair: reference[pair] for pair in parse_pairs(pairs_file) if pair in reference}
         return evaluate.agreement(root / spec["images"], fundamentals, conf["model"]["conf"], weights=checkpoint,
                                   threshold=spec["threshold"], min_inliers=spec["min_inliers"], output=scores)

@@ -1,10 +1,14 @@
-"""LoFTR's fine-level transformer (``loftr_fine``): linear-attention self and cross layers on the W x W
-windows of every coarse match, each window its own short sequence."""
+"""LoFTR's local feature transformer: linear-attention self and cross layers.
+
+One block, two uses: LoFTR's coarse transformer (``loftr_coarse``: the two coarse feature maps as long
+sequences, with padding masks) and the fine transformer of LoFTR and ASpanFormer (``loftr_fine``: the W x W
+windows of every coarse match, each window its own short sequence).
+"""
 import torch
 import torch.nn as nn
 
 from ..config import merge
-from .linear_attention import elu_feature_map
+from .linear_attention import elu_feature_map, linear_attention
 
 WINDOW_CHUNK = 128
 
@@ -48,38 +52,42 @@ class EncoderLayer(nn.Module):
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
 
-    def forward(self, x, source):
-        """x: [M, L, C], source: [M, S, C] -> [M, L, C]."""
-        message = windowed_linear_attention(self.q_proj(x), self.k_proj(source), self.v_proj(source), self.num_heads)
+    def forward(self, x, source, x_mask=None, source_mask=None):
+        """x: [M, L, C], source: [M, S, C]; masks [M, L], [M, S] (True = valid) -> [M, L, C]."""
+        q, k, v = self.q_proj(x), self.k_proj(source), self.v_proj(source)
+        if x_mask is None and source_mask is None and k.shape[1] <= k.shape[2]:
+            message = windowed_linear_attention(q, k, v, self.num_heads)
+        else:  # long sequences: one block-diagonal [C, C] summary per sample is the cheaper form
+            message = linear_attention(q, k, v, self.num_heads, x_mask, source_mask)
         message = self.norm1(self.merge(message))
         return x + self.norm2(self.mlp(torch.cat([x, message], -1)))
 
 
-class FineTransformer(nn.Module):
+class LocalFeatureTransformer(nn.Module):
     def __init__(self, config=None):
         super().__init__()
-        self.config = conf = merge(default_config, config, source="aspanformer fine transformer config")
+        self.config = conf = merge(default_config, config, source="loftr transformer config")
         if any(name not in ("self", "cross") for name in conf["layer_names"]):
-            raise ValueError(f"fine transformer layer names must be 'self' or 'cross', got {conf['layer_names']}")
+            raise ValueError(f"transformer layer names must be 'self' or 'cross', got {conf['layer_names']}")
         self.layers = nn.ModuleList([EncoderLayer(conf["d_model"], conf["nhead"]) for _ in conf["layer_names"]])
 
-    def forward(self, feat0, feat1):
-        """feat0, feat1: [M, W*W, C] windows -> same shapes.
+    def forward(self, feat0, feat1, mask0=None, mask1=None):
+        """feat0: [M, L, C], feat1: [M, S, C]; masks [M, L], [M, S] (True = valid) -> same shapes.
 
-        Cross layers update image0 from image1, then image1 from the *updated* image0. Windows are
-        independent, so they go through in chunks whose activations stay in the CPU caches (about twice
-        as fast as one pass over thousands of windows; same results).
+        Cross layers update image0 from image1, then image1 from the *updated* image0. Many short
+        sequences (fine windows) are independent, so they go through in chunks whose activations stay in
+        the CPU caches (about twice as fast as one pass over thousands of windows; same results).
         """
-        if len(feat0) > WINDOW_CHUNK:
+        if len(feat0) > WINDOW_CHUNK and mask0 is None and mask1 is None:
             chunks = [self.transform(a, b) for a, b in zip(feat0.split(WINDOW_CHUNK), feat1.split(WINDOW_CHUNK))]
             return torch.cat([a for a, _ in chunks]), torch.cat([b for _, b in chunks])
-        return self.transform(feat0, feat1)
+        return self.transform(feat0, feat1, mask0, mask1)
 
-    def transform(self, feat0, feat1):
+    def transform(self, feat0, feat1, mask0=None, mask1=None):
         for layer, name in zip(self.layers, self.config["layer_names"]):
             if name == "self":
-                feat0, feat1 = layer(feat0, feat0), layer(feat1, feat1)
+                feat0, feat1 = layer(feat0, feat0, mask0, mask0), layer(feat1, feat1, mask1, mask1)
             else:
-                feat0 = layer(feat0, feat1)
-                feat1 = layer(feat1, feat0)
+                feat0 = layer(feat0, feat1, mask0, mask1)
+                feat1 = layer(feat1, feat0, mask1, mask0)
         return feat0, feat1

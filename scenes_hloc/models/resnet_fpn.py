@@ -1,4 +1,5 @@
-"""ASpanFormer's feature extractor: LoFTR's ResNet-FPN 8/2 and the sinusoidal coarse position encoding."""
+"""LoFTR's feature extractor, shared by LoFTR and ASpanFormer: the ResNet-FPN 8/2 and the sinusoidal coarse
+position encoding."""
 import math
 
 import torch
@@ -53,7 +54,7 @@ class ResNetFPN_8_2(nn.Module):
 
     def __init__(self, config=None):
         super().__init__()
-        self.config = conf = merge(default_config, config, source="aspanformer backbone config")
+        self.config = conf = merge(default_config, config, source="resnet-fpn backbone config")
         initial, (dim1, dim2, dim3) = conf["initial_dim"], conf["block_dims"]
         self.conv1 = nn.Conv2d(1, initial, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(initial)
@@ -80,17 +81,20 @@ class ResNetFPN_8_2(nn.Module):
         return x3_out, x1_out
 
 
-def sine_position_encoding(height, width, channels, scale=(1.0, 1.0), device=None):
-    """[1, channels, height, width] sinusoidal encoding of 1-based cell positions (LoFTR's fixed variant).
+def sine_position_encoding(height, width, channels, scale=(1.0, 1.0), device=None, original=False):
+    """[1, channels, height, width] sinusoidal encoding of 1-based cell positions.
 
-    Channel 4k/4k+1 hold sin/cos(x·f_k), 4k+2/4k+3 sin/cos(y·f_k) with f_k = 10000^(-2k/(C/2));
-    scale = (sy, sx) multiplies the positions (test-to-train resolution ratio).
+    Channel 4k/4k+1 hold sin/cos(x·f_k), 4k+2/4k+3 sin/cos(y·f_k) with f_k = 10000^(-2k/(C/2)) (LoFTR's fixed
+    variant); ``original`` gives the frequencies LoFTR was first released with, f_k = exp(-2k): its code divided
+    by C with a floor division by 2 (``-log(10000) / C // 2`` = -1), and its outdoor / indoor checkpoints were
+    trained with that (zju3dv/LoFTR issue 41). scale = (sy, sx) multiplies the positions (test-to-train
+    resolution ratio).
     """
     ones = torch.ones(height, width, device=device)
     y = ones.cumsum(0)[None] * scale[0]
     x = ones.cumsum(1)[None] * scale[1]
-    frequency = torch.exp(torch.arange(0, channels // 2, 2, device=device).float()
-                          * (-math.log(10000.0) / (channels // 2)))[:, None, None]
+    rate = (-math.log(10000.0) / channels) // 2 if original else -math.log(10000.0) / (channels // 2)
+    frequency = torch.exp(torch.arange(0, channels // 2, 2, device=device).float() * rate)[:, None, None]
     pe = torch.stack([torch.sin(x * frequency), torch.cos(x * frequency),
                       torch.sin(y * frequency), torch.cos(y * frequency)], 1)
     return pe.reshape(1, channels, height, width)
@@ -100,12 +104,14 @@ class PositionEncodingSine(nn.Module):
     """Adds the encoding to coarse features and returns it too (ASpanFormer also feeds it as position input).
 
     train_res / test_res ([H, W] in pixels): when both are set, positions are scaled by train/test so the
-    encoding at the test resolution spans the range seen in training. Holds no state.
+    encoding at the test resolution spans the range seen in training. ``original``: LoFTR's first-release
+    frequencies (see ``sine_position_encoding``). Holds no state.
     """
 
-    def __init__(self, d_model, train_res=None, test_res=None):
+    def __init__(self, d_model, train_res=None, test_res=None, original=False):
         super().__init__()
         self.d_model = d_model
+        self.original = original
         if train_res is not None and test_res is not None:
             self.scale = (train_res[0] / test_res[0], train_res[1] / test_res[1])
         else:
@@ -115,7 +121,7 @@ class PositionEncodingSine(nn.Module):
     def encoding(self, height, width, device):
         key = (height, width, str(device))
         if key not in self._cache:
-            self._cache[key] = sine_position_encoding(height, width, self.d_model, self.scale, device)
+            self._cache[key] = sine_position_encoding(height, width, self.d_model, self.scale, device, self.original)
         return self._cache[key]
 
     def forward(self, feat):
