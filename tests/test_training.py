@@ -226,11 +226,13 @@ def test_shipped_training_configs_load():
     from pathlib import Path
     configs = Path(__file__).resolve().parents[1] / "configs"
     training = [p for p in configs.rglob("*.yaml") if not p.name.startswith("synth")]
-    assert len(training) >= 12
+    assert len(training) >= 14
     assert trainer.load_config(configs / "pretrain_scenes_base.yaml")["data"]["train"][0]["supervision"] == "depth"
     for path in (p for p in training if not p.name.startswith("pretrain")):  # the paper's fine-tuning settings
         conf = trainer.load_config(path)
         assert conf["optim"]["lr"] == 1e-4 and conf["optim"]["weight_decay"] == 0.01, path
+    loftr = trainer.load_config(configs / "euroc_loftr_indoor_bootstrap.yaml")
+    assert loftr["model"]["conf"] == "loftr_indoor" and loftr["data"]["train"][0]["supervision"] == "bootstrap"
     ablation = trainer.load_config(configs / "ablations" / "euroc_theta1.yaml")
     assert ablation["loss"]["theta"] == 1.0 and ablation["data"]["train"][0]["supervision"] == "pose"
 
@@ -289,6 +291,33 @@ def test_aspanformer_flow_loss_follows_the_pseudo_ground_truth(indoor_320):
     flow = terms["flow"].item()
     without, terms = trainer.training_loss(network, batch, {**conf["loss"], "flow_weight": 0.0}, no_autocast)
     assert terms["flow"] == 0 and without.item() == pytest.approx(loss.item() - flow, rel=1e-4)
+
+
+def test_loftr_fine_tunes_with_pose_and_bootstrap_supervision(indoor_320, tmp_path):
+    """LoFTR through the same loop, from nothing but its contract: pose pairs and bootstrap pairs (F from a
+    supervision file) mixed; the coarse transformer gets gradients, no architecture-specific term appears, and
+    the checkpoint loads into the fine-tuned conf."""
+    from scenes_hloc.pipelines.adapt import pose_supervision
+    reference = pose_supervision(indoor_320 / "sparse", indoor_320 / "pairs-train.txt", tmp_path / "supervision.h5")
+    output = tmp_path / "loftr"
+    final = trainer.main(_config(indoor_320, output, steps=2, model={"conf": "loftr_outdoor"}, data={"train": [
+        {"collection": str(indoor_320), "supervision": "pose", "weight": 1.0},
+        {"collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(reference), "weight": 1.0}]}))
+    train = [r for r in _log(output) if r["kind"] == "train"]
+    assert len(train) == 2 and all(r["coarse_epipolar"] > 0 and "flow" not in r for r in train)
+    _, header = read_checkpoint(final)
+    assert header["arch"] == "loftr" and header["variant"] == "outdoor"
+    matcher = load_model(get_conf("scenes_loftr_outdoor", weights=str(final))["model"], "cpu")
+    assert matcher.checkpoint_header["meta"]["step"] == 2
+
+    conf = trainer.load_config(_config(indoor_320, "unused", model={"conf": "loftr_outdoor"}))
+    network, arch, _ = trainer.build_network(conf)
+    network.train()
+    loss, terms = trainer.training_loss(network, _pose_batch(indoor_320), conf["loss"],
+                                        torch.autocast("cpu", enabled=False))
+    loss.backward()
+    assert arch == "loftr" and set(terms) == {"coarse_epipolar", "fine_epipolar", "matches"}
+    assert network.loftr_coarse.layers[0].q_proj.weight.grad.abs().sum() > 0
 
 
 def test_input_size_that_does_not_fit_the_network_fails_before_training(indoor_320, tmp_path):
