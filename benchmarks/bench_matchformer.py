@@ -29,6 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from scenes_hloc.models import PACKAGED_WEIGHTS, default_device
 from scenes_hloc.models.matchformer import VARIANTS, Matcher
+from scenes_hloc.models.wrapper import bf16_is_native
 
 REPO = Path(__file__).resolve().parents[1]
 HEIGHT, WIDTH = 480, 640
@@ -152,9 +153,15 @@ def start_report(args):
     device = default_device(args.device)
     torch.set_num_threads(args.threads)
     pair = test_pair(device)
-    peaks = {"fp32": matmul_peak(device, torch.float32), "bf16": matmul_peak(device, torch.bfloat16)}
+    peaks = {"fp32": matmul_peak(device, torch.float32)}
+    if bf16_is_native(device.type):
+        peaks["bf16"] = matmul_peak(device, torch.bfloat16)
+        fast = f"bf16 {peaks['bf16']:.0f} GFLOP/s"
+    else:  # emulated bf16 would take minutes to measure, and the fast mode runs in fp32 here anyway
+        peaks["bf16"] = peaks["fp32"]
+        fast = "bf16 not native (fast mode = fp32)"
     print(f"device {device} ({torch.get_num_threads()} threads), torch {torch.__version__}, pair {WIDTH}x{HEIGHT}; "
-          f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+          f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, {fast}")
     print(f"{'variant':<12} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} "
           f"{'GFLOP/s':>8} {'% peak':>7} {'+mem MiB':>9} {'matches':>8} {'agree':>6}")
     return device, pair, peaks

@@ -1,5 +1,5 @@
-"""Deterministic weights for the parity tests (MatchFormer, ASpanFormer): fill rule B of
-shared/reference/matchers.md (splitmix64), and what both parity tests share."""
+"""Deterministic weights for the parity tests (MatchFormer, ASpanFormer, LoFTR): fill rule B of
+shared/reference/matchers.md (splitmix64), and what the parity tests share."""
 import json
 from pathlib import Path
 
@@ -59,6 +59,25 @@ def rule_b_state_dict(name):
             raise ValueError(f"unknown fill class {fill_class} of {key}")
         state[key] = torch.from_numpy(np.asarray(values, dtype=np.float32).reshape(shape))
     return state
+
+
+def rule_b_fill(state):
+    """Rule B's values for every key of a state dict that has no manifest (LoFTR: the keys of our network, which
+    equal kornia's): keys ranked in sorted order, integer buffers zero, running variances 1 + |r|, 1-D weights
+    (BatchNorm and LayerNorm scales) 1 + 0.1 r."""
+    rank = {key: k for k, key in enumerate(sorted(state))}
+    filled = {}
+    for key, value in state.items():
+        if not value.is_floating_point():
+            filled[key] = torch.zeros_like(value)
+            continue
+        base = rule_b_base(rank[key], list(value.shape))
+        if key.endswith("running_var"):
+            base = 1.0 + np.abs(base)
+        elif value.dim() == 1 and key.endswith("weight"):
+            base = 1.0 + 0.1 * base
+        filled[key] = torch.from_numpy(np.asarray(base, dtype=np.float32).reshape(value.shape))
+    return filled
 
 
 INITIAL_VALUES = {"coarse_matching.temperature": 10.0, "attention.temp": 1.0}

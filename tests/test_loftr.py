@@ -2,14 +2,13 @@
 layouts (official Lightning file with ``matcher.``, kornia's plain state dict), and the hloc wrapper."""
 import copy
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 from kornia.feature import LoFTR as KorniaLoFTR
 from kornia.feature.loftr.loftr import default_cfg
 
-from matchformer_fill import rule_b_base
+from matchformer_fill import rule_b_fill
 from scenes_hloc.models import get_conf, load_model
 from scenes_hloc.models.checkpoint import CheckpointError
 from scenes_hloc.models.loftr import build_network
@@ -19,24 +18,6 @@ TEMPERATURE = 0.01
 # confidences to 1e-4 absolute at the released temperature 0.1 (as for ASpanFormer, matchers.md 9.5); the
 # logits here are 0.1 / TEMPERATURE times larger, and so are their float32 rounding differences
 CONF_TOLERANCE = 1e-4 * 0.1 / TEMPERATURE
-
-
-def filled_state(network):
-    """Deterministic weights for every key of ``network`` (rule B of the parity data, per sorted key)."""
-    state = network.state_dict()
-    rank = {key: k for k, key in enumerate(sorted(state))}
-    filled = {}
-    for key, value in state.items():
-        if not value.is_floating_point():
-            filled[key] = torch.zeros_like(value)
-            continue
-        base = rule_b_base(rank[key], list(value.shape))
-        if key.endswith("running_var"):
-            base = 1.0 + np.abs(base)
-        elif value.dim() == 1 and key.endswith("weight"):  # BatchNorm and LayerNorm scales
-            base = 1.0 + 0.1 * base
-        filled[key] = torch.from_numpy(np.asarray(base, dtype=np.float32).reshape(value.shape))
-    return filled
 
 
 def textured_pair(shape0=(240, 320), shape1=(240, 320)):
@@ -72,7 +53,7 @@ def run_kornia(model, image0, image1):
 def weights(request, tmp_path_factory):
     """(variant, official-layout checkpoint path, state dict)."""
     network, _ = build_network(request.param)
-    state = filled_state(network)
+    state = rule_b_fill(network.state_dict())
     path = tmp_path_factory.mktemp(request.param) / "loftr.ckpt"
     torch.save({"state_dict": {f"matcher.{k}": v for k, v in state.items()}, "epoch": 0}, path)
     return request.param, path, state

@@ -127,38 +127,18 @@ class ASpanFormer(LoFTRFamilyNetwork):
         (+ log_conf_matrix with gradients), b_ids, i_ids, j_ids, gt_mask, m_bids, mkpts0_c, mkpts1_c, mconf,
         W, expec_f [M, 3] (x, y, std), mkpts0_f, mkpts1_f. Only image1's points are refined.
         """
-        image0, image1 = data["image0"], data["image1"]
-        for name, image in (("image0", image0), ("image1", image1)):
-            problem = self.size_problem(*image.shape[2:])
-            if problem:
-                raise ValueError(f"ASpanFormer cannot take {name} of size {tuple(image.shape[2:])}: {problem}; "
-                                 f"the Matcher wrapper resizes/pads any image to a valid size")
-        n = image0.shape[0]
-        data.update(bs=n, hw0_i=image0.shape[2:], hw1_i=image1.shape[2:])
-        if image0.shape == image1.shape:
-            feat_c, feat_f = self.backbone(torch.cat([image0, image1]))
-            (feat_c0, feat_c1), (feat_f0, feat_f1) = feat_c.split(n), feat_f.split(n)
-        else:
-            (feat_c0, feat_f0), (feat_c1, feat_f1) = self.backbone(image0), self.backbone(image1)
-        data.update(hw0_c=feat_c0.shape[2:], hw1_c=feat_c1.shape[2:], hw0_f=feat_f0.shape[2:], hw1_f=feat_f1.shape[2:],
-                    feat_f0=feat_f0, feat_f1=feat_f1)
-
+        self.check_sizes(data)
+        feat_c0, feat_c1 = self.extract(data)
         ds0 = coarsest_pooling(data["hw0_c"], self.coarsest_level)
         ds1 = coarsest_pooling(data["hw1_c"], self.coarsest_level)
         mask0, mask1 = data.get("mask0"), data.get("mask1")
         (feat_c0, pe0), (feat_c1, pe1) = self.pos_encoding(feat_c0), self.pos_encoding(feat_c1)
         feat_c0, feat_c1, flow0, flow1 = self.loftr_coarse(feat_c0, feat_c1, pe0, pe1, mask0, mask1, ds0, ds1)
         feat_c0, feat_c1 = feat_c0.flatten(2).transpose(1, 2), feat_c1.flatten(2).transpose(1, 2)
-        data.update(feat_c0=feat_c0, feat_c1=feat_c1, ds0=ds0, ds1=ds1, predict_flow=(flow0, flow1))
-
+        data.update(ds0=ds0, ds1=ds1, predict_flow=(flow0, flow1))
         mask_c0 = mask0.flatten(-2) if mask0 is not None else None
         mask_c1 = mask1.flatten(-2) if mask1 is not None else None
-        self.coarse_matching(feat_c0, feat_c1, data, mask_c0, mask_c1)
-        windows0, windows1 = self.fine_preprocess(feat_f0, feat_f1, feat_c0, feat_c1, data)
-        if len(windows0):
-            windows0, windows1 = self.loftr_fine(windows0, windows1)
-        self.fine_matching(windows0, windows1, data)
-        return data
+        return self.match(feat_c0, feat_c1, data, mask_c0, mask_c1)
 
     def auxiliary_loss(self, data, coarse_pairs, loss_conf):
         """ASpanFormer's flow loss: its flow predictions must point along the supervised coarse pairs."""

@@ -15,8 +15,6 @@ network takes any two sizes that are multiples of 8 (the wrapper resizes to them
 """
 import sys
 
-import torch
-
 from .checkpoint import load_weights
 from .coarse_matching import CoarseMatching
 from .fine_matching import FineMatching
@@ -93,35 +91,12 @@ class LoFTR(LoFTRFamilyNetwork):
         [N, 128, H/2, W/2], conf_matrix, b_ids, i_ids, j_ids, gt_mask, m_bids, mkpts0_c, mkpts1_c, mconf, W,
         expec_f [M, 3] (x, y, std), mkpts0_f, mkpts1_f. Only image1's points are refined.
         """
-        image0, image1 = data["image0"], data["image1"]
-        for name, image in (("image0", image0), ("image1", image1)):
-            problem = self.size_problem(*image.shape[2:])
-            if problem:
-                raise ValueError(f"LoFTR cannot take {name} of size {tuple(image.shape[2:])}: {problem}; "
-                                 f"the Matcher wrapper resizes any image to a valid size")
-        n = image0.shape[0]
-        data.update(bs=n, hw0_i=image0.shape[2:], hw1_i=image1.shape[2:])
-        if image0.shape == image1.shape:
-            feat_c, feat_f = self.backbone(torch.cat([image0, image1]))
-            (feat_c0, feat_c1), (feat_f0, feat_f1) = feat_c.split(n), feat_f.split(n)
-        else:
-            (feat_c0, feat_f0), (feat_c1, feat_f1) = self.backbone(image0), self.backbone(image1)
-        data.update(hw0_c=feat_c0.shape[2:], hw1_c=feat_c1.shape[2:], hw0_f=feat_f0.shape[2:],
-                    hw1_f=feat_f1.shape[2:], feat_f0=feat_f0, feat_f1=feat_f1)
-
-        feat_c0 = self.pos_encoding(feat_c0)[0].flatten(2).transpose(1, 2)
-        feat_c1 = self.pos_encoding(feat_c1)[0].flatten(2).transpose(1, 2)
+        self.check_sizes(data)
+        feat_c0, feat_c1 = (self.pos_encoding(feat)[0].flatten(2).transpose(1, 2) for feat in self.extract(data))
         mask_c0 = data["mask0"].flatten(-2) if "mask0" in data else None
         mask_c1 = data["mask1"].flatten(-2) if "mask1" in data else None
         feat_c0, feat_c1 = self.loftr_coarse(feat_c0, feat_c1, mask_c0, mask_c1)
-        data.update(feat_c0=feat_c0, feat_c1=feat_c1)
-
-        self.coarse_matching(feat_c0, feat_c1, data, mask_c0, mask_c1)
-        windows0, windows1 = self.fine_preprocess(feat_f0, feat_f1, feat_c0, feat_c1, data)
-        if len(windows0):
-            windows0, windows1 = self.loftr_fine(windows0, windows1)
-        self.fine_matching(windows0, windows1, data)
-        return data
+        return self.match(feat_c0, feat_c1, data, mask_c0, mask_c1)
 
 
 def missing_weights_message(variant):

@@ -98,24 +98,11 @@ class MatchFormer(LoFTRFamilyNetwork):
         if image0.shape != image1.shape:
             raise ValueError(f"MatchFormer needs equal image sizes, got {tuple(image0.shape)} and "
                              f"{tuple(image1.shape)}; the Matcher wrapper pads pairs to a common size")
-        problem = self.size_problem(*image0.shape[2:])
-        if problem:
-            raise ValueError(f"MatchFormer cannot take images of size {tuple(image0.shape[2:])}: {problem}")
-        n = image0.shape[0]
-        data.update(bs=n, hw0_i=image0.shape[2:], hw1_i=image1.shape[2:])
-        feat_c, feat_f = self.backbone(torch.cat([image0, image1]))
-        data.update(hw0_c=feat_c.shape[2:], hw1_c=feat_c.shape[2:], hw0_f=feat_f.shape[2:], hw1_f=feat_f.shape[2:])
-        tokens = feat_c.permute(0, 2, 3, 1).flatten(1, 2)
-        feat_c0, feat_c1 = tokens[:n], tokens[n:]
-        feat_f0, feat_f1 = feat_f[:n], feat_f[n:]
-        data.update(feat_c0=feat_c0, feat_c1=feat_c1, feat_f0=feat_f0, feat_f1=feat_f1)
-
+        self.check_sizes(data)
+        feat_c0, feat_c1 = (feat.flatten(2).transpose(1, 2) for feat in self.extract(data))
         mask_c0 = data["mask0"].flatten(-2) if "mask0" in data else None
         mask_c1 = data["mask1"].flatten(-2) if "mask1" in data else None
-        self.coarse_matching(feat_c0, feat_c1, data, mask_c0, mask_c1)
-        windows0, windows1 = self.fine_preprocess(feat_f0, feat_f1, feat_c0, feat_c1, data)
-        self.fine_matching(windows0, windows1, data)
-        return data
+        return self.match(feat_c0, feat_c1, data, mask_c0, mask_c1)
 
 
 def variant_shapes():

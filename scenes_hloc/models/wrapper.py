@@ -87,6 +87,44 @@ class LoFTRFamilyNetwork(nn.Module):
         step = self.coarse_stride
         return f"H and W must be multiples of {step}" if height % step or width % step else None
 
+    def check_sizes(self, data):
+        for name in ("image0", "image1"):
+            problem = self.size_problem(*data[name].shape[2:])
+            if problem:
+                raise ValueError(f"{type(self).__name__} cannot take {name} of size {tuple(data[name].shape[2:])}: "
+                                 f"{problem}; the Matcher wrapper resizes (and pads) any image to a valid size")
+
+    def extract(self, data):
+        """Backbone features of image0 and image1 (one pass when their sizes are equal).
+
+        Returns coarse features [N, C, H0c, W0c], [N, C, H1c, W1c]; writes bs, hw{0,1}_{i,c,f} and the fine
+        features feat_f0, feat_f1 [N, Cf, Hf, Wf].
+        """
+        image0, image1 = data["image0"], data["image1"]
+        n = image0.shape[0]
+        data.update(bs=n, hw0_i=image0.shape[2:], hw1_i=image1.shape[2:])
+        if image0.shape == image1.shape:
+            feat_c, feat_f = self.backbone(torch.cat([image0, image1]))
+            (feat_c0, feat_c1), (feat_f0, feat_f1) = feat_c.split(n), feat_f.split(n)
+        else:
+            (feat_c0, feat_f0), (feat_c1, feat_f1) = self.backbone(image0), self.backbone(image1)
+        data.update(hw0_c=feat_c0.shape[2:], hw1_c=feat_c1.shape[2:], hw0_f=feat_f0.shape[2:],
+                    hw1_f=feat_f1.shape[2:], feat_f0=feat_f0, feat_f1=feat_f1)
+        return feat_c0, feat_c1
+
+    def match(self, feat_c0, feat_c1, data, mask_c0=None, mask_c1=None):
+        """The shared heads on transformed coarse tokens feat_c0 [N, L, C], feat_c1 [N, S, C] (masks [N, L],
+        [N, S]): coarse matching, the fine windows (through the fine transformer ``loftr_fine`` where the
+        architecture has one), fine matching."""
+        data.update(feat_c0=feat_c0, feat_c1=feat_c1)
+        self.coarse_matching(feat_c0, feat_c1, data, mask_c0, mask_c1)
+        windows0, windows1 = self.fine_preprocess(data["feat_f0"], data["feat_f1"], feat_c0, feat_c1, data)
+        fine_transformer = getattr(self, "loftr_fine", None)
+        if fine_transformer is not None and len(windows0):
+            windows0, windows1 = fine_transformer(windows0, windows1)
+        self.fine_matching(windows0, windows1, data)
+        return data
+
     def auxiliary_loss(self, data, coarse_pairs, loss_conf):
         """{term: loss} of the architecture's own extra supervision (none by default).
 
