@@ -87,7 +87,7 @@ def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_
     assert not (output / "model.pt").exists() and not (output / "adapted.json").exists()
     # no retrieval pair above the floor and no sequential neighbours: said before any matching
     unrelated = {**SMALL, "pairs": {"num_matched": 3, "min_score": 0.9999, "sequential": 0}}
-    with pytest.raises(ValueError, match=r"No train pairs among the \d+ train images .* retrieval floor 0.9999"):
+    with pytest.raises(ValueError, match=r"No train pairs among the \d+ train images of .*photos \(retrieval floor 0.9999\)"):
         adapt.main(unrelated, images, tmp_path / "out-unrelated")
     assert not (tmp_path / "out-unrelated" / "supervision-train.h5").exists()
     with pytest.raises(ValueError, match="eval_model and eval_pairs go together"):
