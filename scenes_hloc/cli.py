@@ -59,7 +59,7 @@ def _match(args):
 
 def _demo(args):
     from .pipelines import demo
-    rows = demo.ROWS + (("scenes_pose_eval_size",) if args.eval_size_row else ()) \
+    rows = demo.ROWS + (demo.EVAL_SIZE_ROWS if args.eval_size_row else ()) \
         + tuple(f"scenes_pose_{name}" for name in args.ablation or ())
     overrides = {k: getattr(args, k) for k in ("steps", "lr", "seed", "split") if getattr(args, k) is not None}
     demo.main(args.output, rows=rows, overrides=overrides)
@@ -221,7 +221,8 @@ def build_parser():
     demo.add_argument("--ablation", choices=list(ABLATIONS), action="append",
                       help="also fine-tune with this variant of pose-supervised SCENES and add its row (repeatable)")
     demo.add_argument("--eval-size-row", action="store_true",
-                      help="also fine-tune with pose supervision at the matching size (640x480) and add its row")
+                      help="also fine-tune with pose supervision at the matching size (640x480), and its BatchNorm-only "
+                           "control at that size, and add their rows")
     demo.add_argument("--steps", type=number_argument(integer=True, minimum=1), help="fine-tuning steps of every adapted row and control (default 200)")
     demo.add_argument("--lr", type=number_argument(minimum=0), help="their learning rate (default 3e-5)")
     demo.add_argument("--seed", type=int, help="seed of the renders and the training (default 11)")

@@ -65,3 +65,14 @@ def test_over_seeds_gives_mean_and_sample_spread_of_rows_and_gains():
     assert summary["rows"]["scenes_pose"]["auc@10"] == pytest.approx([14.0, 2 ** 0.5 * 2])
     assert summary["gains"]["scenes_pose"]["base"]["auc@10"] == pytest.approx([4.0, 2 ** 0.5 * 2])
     assert "| scenes_pose | base | +4.0 ± 2.8 |" in demo.seeds_table(summary)
+
+
+def test_the_eval_size_row_is_measured_against_its_own_size_control():
+    rows = {name: dict.fromkeys(demo.GAIN_KEYS, value) for name, value in (
+        ("base", 10.0), ("bn_adapt", 12.0), ("scenes_pose", 15.0), ("bn_adapt_eval_size", 14.0),
+        ("scenes_pose_eval_size", 20.0))}
+    table = demo.gains(rows)
+    assert table["scenes_pose_eval_size"]["bn_adapt_eval_size"]["auc@10"] == 6.0
+    assert set(table["scenes_pose_eval_size"]) == {"base", "bn_adapt", "bn_adapt_eval_size"}
+    assert set(table["scenes_pose"]) == {"base", "bn_adapt"}
+    assert set(table["bn_adapt_eval_size"]) == {"base"}

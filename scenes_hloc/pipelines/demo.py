@@ -13,7 +13,8 @@
 7. before/after match pictures coloured by epipolar error;
 8. the hloc-format pipeline with the fine-tuned model: dense matching + pycolmap reconstruction.
 
-Optional rows: ``scenes_pose_eval_size`` (pose fine-tuning at the size the rows are matched at) and
+Optional rows: ``scenes_pose_eval_size`` (pose fine-tuning at the size the rows are matched at) with its own
+control ``bn_adapt_eval_size`` (BatchNorm-only at that size), and
 ``scenes_pose_<ablation>`` (the paper's ablations, ``ABLATIONS``). Settings are chosen with
 ``split: val`` (the validation trajectory), never on the test pairs. The peer baselines are left out to keep
 the time; ``benchmarks/bench_matchers.py`` scores them on the same test pairs.
@@ -78,7 +79,8 @@ ABLATIONS = {  # the paper's ablations of pose-supervised SCENES: row scenes_pos
     "noise1deg": {"data": {"pose_noise_deg": 1.0}},
     "noise2deg": {"data": {"pose_noise_deg": 2.0}},
 }
-OPTIONAL_ROWS = ("scenes_pose_eval_size", *(f"scenes_pose_{name}" for name in ABLATIONS))
+EVAL_SIZE_ROWS = ("bn_adapt_eval_size", "scenes_pose_eval_size")
+OPTIONAL_ROWS = (*EVAL_SIZE_ROWS, *(f"scenes_pose_{name}" for name in ABLATIONS))
 
 
 def render(name, output, settings, **overrides):
@@ -145,14 +147,17 @@ def reconstruct(output, drone, pairs, weights, settings):
 
 
 def gains(rows):
-    """{row: {reference: {key: row - reference}}}: the fine-tuned rows over the base and over bn_adapt,
-    bn_adapt over the base (references absent from ``rows`` are left out)."""
+    """{row: {reference: {key: row - reference}}}: the fine-tuned rows over the base and over bn_adapt (the
+    eval-size row also over its own control, bn_adapt_eval_size), the BatchNorm-only rows over the base
+    (references absent from ``rows`` are left out)."""
     table = {}
     for row, values in rows.items():
         if row.startswith("scenes"):
             references = [r for r in REFERENCES if r in rows]
+            if row == "scenes_pose_eval_size" and "bn_adapt_eval_size" in rows:
+                references.append("bn_adapt_eval_size")
         else:
-            references = ["base"] if row == "bn_adapt" and "base" in rows else []
+            references = ["base"] if row.startswith("bn_adapt") and "base" in rows else []
         if references:
             table[row] = {r: {k: values[k] - rows[r][k] for k in GAIN_KEYS} for r in references}
     return table
@@ -256,6 +261,8 @@ def main(output=None, rows=ROWS, overrides=None):
         "source_control": source_control,
         "scenes_pose": lambda: finetune("scenes_pose", [pose_data]),
         "scenes_bootstrap": bootstrapped,
+        "bn_adapt_eval_size": lambda: finetune("bn_adapt_eval_size", [pose_data], optim={"update": "batchnorm"},
+                                               image_size=settings["eval_size"]),
         "scenes_pose_eval_size": lambda: finetune("scenes_pose_eval_size", [pose_data],
                                                   image_size=settings["eval_size"]),
         **{f"scenes_pose_{name}": (lambda name=name: ablation(name)) for name in ABLATIONS},
