@@ -14,23 +14,21 @@ and the fast mode's agreement on many matches.
 import argparse
 import tempfile
 
-from bench_matchformer import common_arguments, report_modes, rule_b_state_dict, start_report, weights_file
+from bench_matchformer import (common_arguments, report_modes, rule_b_state_dict, start_report, threshold_argument,
+                              thresholds, weights_file)
 from scenes_hloc.models.aspanformer import VARIANTS, Matcher
 
 
 def main(argv=None):
-    parser = common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser = threshold_argument(common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0])))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--match-thresholds", type=float, nargs="+", default=None,
-                        help="coarse thresholds (default: 0.2 with official weights, 0.2 and 0 under rule B)")
     args = parser.parse_args(argv)
     device, pair, peaks = start_report(args)
     with tempfile.TemporaryDirectory() as scratch:
         for variant in args.variants:
             path, kind = weights_file(VARIANTS[variant]["file"], args.weights_dir, scratch,
                                       lambda: {"state_dict": rule_b_state_dict(f"aspanformer_{variant}")})
-            thresholds = args.match_thresholds or ([0.2] if kind == "official" else [0.2, 0.0])
-            for threshold in thresholds:
+            for threshold in thresholds(args, kind):
                 report_modes(f"{variant}@{threshold:g}", kind,
                              lambda mode: Matcher({"variant": variant, "weights": str(path), "precision": mode,
                                                    "match_threshold": threshold}),

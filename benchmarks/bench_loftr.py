@@ -20,7 +20,8 @@ import torch
 from kornia.feature import LoFTR as KorniaLoFTR
 from kornia.feature.loftr.loftr import default_cfg
 
-from bench_matchformer import REPO, agreement, common_arguments, report_modes, start_report, time_forward, weights_file
+from bench_matchformer import (REPO, agreement, common_arguments, report_modes, start_report, threshold_argument,
+                              thresholds, time_forward, weights_file)
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.models.loftr import VARIANTS, Matcher, build_network
 
@@ -53,27 +54,23 @@ class KorniaContract(torch.nn.Module):
 
 
 def main(argv=None):
-    parser = common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser = threshold_argument(common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0])))
     parser.add_argument("--variants", nargs="+", default=["outdoor", "indoor_new"], choices=list(VARIANTS))
-    parser.add_argument("--match-thresholds", type=float, nargs="+", default=None,
-                        help="coarse thresholds (default: 0.2 with official weights, 0.2 and 0 under rule B)")
     args = parser.parse_args(argv)
     device, pair, peaks = start_report(args)
     with tempfile.TemporaryDirectory() as scratch:
         for variant in args.variants:
             path, kind = weights_file(VARIANTS[variant]["file"], args.weights_dir, scratch,
                                       lambda: rule_b_payload(variant))
-            for threshold in args.match_thresholds or ([0.2] if kind == "official" else [0.2, 0.0]):
+            for threshold in thresholds(args, kind):
                 name = f"{variant}@{threshold:g}"
-                exact = Matcher({"variant": variant, "weights": str(path), "match_threshold": threshold}).to(device)
-                reference = exact({"image0": pair[0], "image1": pair[1]})
-                report_modes(name, kind, lambda mode: Matcher({"variant": variant, "weights": str(path),
-                                                               "precision": mode, "match_threshold": threshold}),
-                             pair, device, peaks, args)
+                options = {"variant": variant, "weights": str(path), "match_threshold": threshold}
+                outputs = report_modes(name, kind, lambda mode: Matcher({**options, "precision": mode}),
+                                       pair, device, peaks, args)
                 kornia = KorniaContract(variant, path, threshold).to(device)
                 seconds, memory, out = time_forward(kornia, pair, device, args.runs)
                 print(f"{name:<12} {kind:<8} {'kornia':<5} {'':>11} {'':>7} {seconds:>7.3f} {'':>8} {'':>7} "
-                      f"{memory / 2 ** 20:>9.0f} {len(out['scores']):>8} {100 * agreement(reference, out):>5.1f}%",
+                      f"{memory / 2 ** 20:>9.0f} {len(out['scores']):>8} {100 * agreement(outputs['fp32'], out):>5.1f}%",
                       flush=True)
 
 

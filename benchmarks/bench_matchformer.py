@@ -167,8 +167,22 @@ def start_report(args):
     return device, pair, peaks
 
 
+def threshold_argument(parser):
+    """``--match-thresholds``, for the benchmarks whose rule-B rows need a second threshold (see ``thresholds``)."""
+    parser.add_argument("--match-thresholds", type=float, nargs="+", default=None,
+                        help="coarse thresholds (default: 0.2 with official weights, 0.2 and 0 under rule B)")
+    return parser
+
+
+def thresholds(args, kind):
+    """The coarse thresholds to time: the requested ones, else 0.2 (the official timings' setting) and, under
+    rule B, where almost no match passes 0.2, also 0 (every mutual nearest neighbour refined)."""
+    return args.match_thresholds or ([0.2] if kind == "official" else [0.2, 0.0])
+
+
 def report_modes(variant, kind, build, pair, device, peaks, args):
-    """One table row per mode (exact fp32, fast bf16) of ``build(precision)`` -> matcher."""
+    """One table row per mode (exact fp32, fast bf16) of ``build(precision)`` -> matcher; returns
+    {mode: output}."""
     outputs = {}
     for mode in ("fp32", "bf16"):
         matcher = build(mode).to(device)
@@ -184,6 +198,7 @@ def report_modes(variant, kind, build, pair, device, peaks, args):
             with torch.profiler.profile() as profiler:
                 matcher({"image0": pair[0], "image1": pair[1]})
             print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+    return outputs
 
 
 def main(argv=None):

@@ -27,10 +27,15 @@ def names_to_pair_old(name0, name1):
     return names_to_pair(name0, name1, separator="_")
 
 
+def pair_keys(name0, name1):
+    """Every key a pair may be stored under, in the order hloc tries them, with whether it is reversed."""
+    return ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
+            (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True))
+
+
 def find_pair(hfile, name0, name1):
     """The key under which (name0, name1) is stored, tried as hloc does; returns (key, reversed)."""
-    for key, reverse in ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
-                         (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True)):
+    for key, reverse in pair_keys(name0, name1):
         if key in hfile:
             return key, reverse
     raise KeyError(f"Could not find pair ({name0}, {name1}) in {hfile.filename}: neither orientation is stored "
@@ -106,8 +111,7 @@ def read_keypoints(path, name):
 
 def delete_pair(hfile, name0, name1):
     """Remove every stored orientation of a pair (nested and old flat keys)."""
-    for key in (names_to_pair(name0, name1), names_to_pair(name1, name0),
-                names_to_pair_old(name0, name1), names_to_pair_old(name1, name0)):
+    for key, _ in pair_keys(name0, name1):
         if key in hfile:
             del hfile[key]
 
@@ -124,12 +128,9 @@ def write_dense_matches(hfile, name0, name1, keypoints0, keypoints1, scores):
 def read_dense_matches(hfile, name0, name1):
     """((keypoints0, keypoints1) [M, 2], scores [M]) of a pair's raw dense matches, in the asked orientation."""
     key, reverse = find_pair(hfile, name0, name1)
-    group = hfile[key]
-    for dataset in ("keypoints0", "keypoints1", "scores"):
-        if dataset not in group:
-            raise KeyError(f"{hfile.filename}: pair '{key}' has no raw dense matches ('{dataset}').")
-    kpts0, kpts1 = group["keypoints0"][()].astype(np.float32), group["keypoints1"][()].astype(np.float32)
-    return (kpts1, kpts0) if reverse else (kpts0, kpts1), group["scores"][()].astype(np.float32)
+    kpts0, kpts1, scores = (_dataset(hfile, key, dataset, "pair").astype(np.float32)
+                            for dataset in ("keypoints0", "keypoints1", "scores"))
+    return (kpts1, kpts0) if reverse else (kpts0, kpts1), scores
 
 
 def add_matches(hfile, name0, name1, indices, scores, num_keypoints):

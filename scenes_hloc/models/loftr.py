@@ -21,7 +21,7 @@ from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .loftr_transformer import LocalFeatureTransformer
 from .resnet_fpn import PositionEncodingSine, ResNetFPN_8_2
-from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple
+from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple, official_weights_message
 
 ARCH = "loftr"
 FAMILY = "LoFTR"
@@ -101,9 +101,7 @@ class LoFTR(LoFTRFamilyNetwork):
 
 def missing_weights_message(variant):
     file = VARIANTS[variant]["file"] if variant in VARIANTS else "<variant>.ckpt"
-    return (f"LoFTR {variant} needs its official checkpoint '{file}' (from {HINT}) or a scenes_hloc checkpoint of "
-            f"that variant. Pass its path as conf model.weights, e.g. get_conf('loftr_{variant}', "
-            f"weights='/path/to/{file}'), or with the CLI's --weights flag. Nothing is downloaded automatically.")
+    return official_weights_message(FAMILY, variant, file, HINT, f"loftr_{variant}")
 
 
 class Matcher(DetectorFreeMatcher):

@@ -19,7 +19,7 @@ from .coarse_matching import CoarseMatching
 from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .matchformer_backbone import MatchFormerBackbone
-from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple, pad_to
+from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple, official_weights_message, pad_to
 
 ARCH = "matchformer"
 FAMILY = "MatchFormer"
@@ -117,10 +117,7 @@ def missing_weights_message(variant):
     if file is None:  # the package's own variant: no official release exists
         return (f"MatchFormer {variant} has no official checkpoint; pass a scenes_hloc checkpoint of it as conf "
                 f"model.weights or with the CLI's --weights flag (conf 'scenes_base' names the shipped one).")
-    return (f"MatchFormer {variant} needs its official checkpoint '{file}' (from {DRIVE_HINT}) or a scenes_hloc "
-            f"checkpoint of that variant. Pass its path as conf model.weights, e.g. "
-            f"get_conf('matchformer_{variant}', weights='/path/to/{file}'), or with the CLI's --weights flag. "
-            f"Nothing is downloaded automatically.")
+    return official_weights_message(FAMILY, variant, file, DRIVE_HINT, f"matchformer_{variant}")
 
 
 class Matcher(DetectorFreeMatcher):

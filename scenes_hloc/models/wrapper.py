@@ -133,6 +133,14 @@ class LoFTRFamilyNetwork(nn.Module):
         return {}
 
 
+def official_weights_message(family, variant, file, source, conf_name):
+    """What to pass when a variant's official checkpoint ``file`` (released in ``source``) is missing."""
+    return (f"{family} {variant} needs its official checkpoint '{file}' (from {source}) or a scenes_hloc "
+            f"checkpoint of that variant. Pass its path as conf model.weights, e.g. "
+            f"get_conf('{conf_name}', weights='/path/to/{file}'), or with the CLI's --weights flag. "
+            f"Nothing is downloaded automatically.")
+
+
 def to_grayscale(image):
     """[N, C, H, W] -> [N, 1, H, W] (ITU-R 601 luma for RGB, as OpenCV's grayscale decode)."""
     if image.shape[1] == 1:
@@ -157,8 +165,10 @@ def fit_to_multiple(image, multiple=8, min_long_side=None):
     return resized, (width / new_w, height / new_h)
 
 
-def pad_to(image, height, width, stride=8):
-    """Zero-pad [N, 1, h, w] bottom/right to (height, width); returns (image, coarse mask [N, H/s, W/s])."""
+def pad_to(image, height, width):
+    """Zero-pad [N, 1, h, w] bottom/right to (height, width); returns (image, coarse mask [N, H/s, W/s]) with
+    s the coarse stride."""
+    stride = LoFTRFamilyNetwork.coarse_stride
     n, _, h, w = image.shape
     padded = F.pad(image, (0, width - w, 0, height - h))
     mask = torch.zeros(n, height // stride, width // stride, dtype=torch.bool, device=image.device)
@@ -194,6 +204,7 @@ class DetectorFreeMatcher(nn.Module):
         "border_rm": None,        # None: the variant's
         "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
     }
+    network_options = ()  # conf keys passed on to build_network
 
     def __init__(self, conf):
         super().__init__()
@@ -204,8 +215,6 @@ class DetectorFreeMatcher(nn.Module):
             conf["variant"], conf["weights"], match_threshold=conf["match_threshold"], border_rm=conf["border_rm"],
             **{key: conf[key] for key in self.network_options})
         self.net.eval()
-
-    network_options = ()  # conf keys passed on to build_network
 
     def fit(self, image0, image1):
         """(network input dict, (scale0, scale1)) for grayscale [1, 1, H, W] images; scale = original / fitted."""
