@@ -102,6 +102,12 @@ def _prepare_san_francisco(args):
     print(f"Prepared San Francisco Landmarks in {output}")
 
 
+def _prepare_stereo_rig(args):
+    from .data import stereo_rig
+    output = stereo_rig.main(args.source, args.output, args.collection)
+    print(f"Wrote the posed stereo collection to {output}")
+
+
 def _optional_int(value):
     return None if value.lower() == "none" else int(value)
 
@@ -315,6 +321,17 @@ def build_parser():
     prep.add_argument("--grid-step", type=int, default=16)
     prep.add_argument("--seed", type=int, default=0)
     prep.set_defaults(run=_prepare_san_francisco)
+
+    from .data import stereo_rig
+    prep = commands.add_parser(
+        "prepare-stereo-rig", help="a stereo rig's chessboard photographs -> posed collection of real photographs",
+        description="Calibrate the rig from its board photographs, undistort them and write a COLMAP model and "
+                    "the left/right pairs (README: real posed collections).")
+    prep.add_argument("--source", type=Path, required=True,
+                      help="folder of the photographs (opencv_stereo: OpenCV's samples/data)")
+    prep.add_argument("--output", type=Path, required=True)
+    prep.add_argument("--collection", choices=sorted(stereo_rig.confs), default="opencv_stereo")
+    prep.set_defaults(run=_prepare_stereo_rig)
     return parser
 
 

@@ -112,3 +112,35 @@ def plot_curves(path, series, title="", xlabel="step", size=(900, 540), log_y=Fa
     cv2.putText(canvas, title, (margin_left, 25), font, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(canvas, xlabel, (margin_left + plot_w // 2 - 20, height - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     _write_png(path, canvas)
+
+
+def plot_bars(path, values, title="", size=(900, None)):
+    """Horizontal grouped bars: ``values`` {row label: {series label: value in [0, 100] or None}}."""
+    series = list(dict.fromkeys(s for row in values.values() for s in row))
+    bar, gap, margin_left, margin_top = 14, 10, 190, 40 + 20 * len(series)
+    width = size[0]
+    height = size[1] or margin_top + len(values) * (len(series) * bar + gap) + 40
+    plot_w = width - margin_left - 60
+    canvas = np.full((height, width, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for tick in range(0, 101, 20):
+        px = margin_left + int(tick / 100 * plot_w)
+        cv2.line(canvas, (px, margin_top - 5), (px, height - 30), (225, 225, 225), 1)
+        cv2.putText(canvas, str(tick), (px - 10, height - 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    y = margin_top
+    for row, row_values in values.items():
+        cv2.putText(canvas, row, (5, y + len(series) * bar // 2 + 5), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        for index, label in enumerate(series):
+            value = row_values.get(label)
+            if value is not None:
+                right = margin_left + int(max(min(value, 100), 0) / 100 * plot_w)
+                cv2.rectangle(canvas, (margin_left, y), (right, y + bar - 2), PALETTE[index % len(PALETTE)], -1)
+                cv2.putText(canvas, f"{value:.1f}", (right + 4, y + bar - 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+            y += bar
+        y += gap
+    for index, label in enumerate(series):
+        cv2.rectangle(canvas, (margin_left, 30 + 20 * index), (margin_left + 25, 42 + 20 * index),
+                      PALETTE[index % len(PALETTE)], -1)
+        cv2.putText(canvas, label, (margin_left + 32, 41 + 20 * index), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, title, (5, 20), font, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    _write_png(path, canvas)

@@ -44,19 +44,19 @@ def architecture(name):
 
 
 confs = {
-    # the package's own models (MatchFormer mini-LA, trained here, shipped in scenes_hloc/weights/):
-    # the base pre-trained on synth_indoor, and the base after SCENES fine-tuning on synth_drone. Each runs
-    # at the long side it matched best at (README): the base at 960 (validation pairs of synth_indoor, AUC@10
-    # 61.0 / 66.1 / 69.0 at 640 / 960 / 1280, for 0.7 / 2.0 / 5.4 s a pair); the fine-tuned model at 640,
+    # the package's own models (MatchFormer mini-LA, trained here, shipped in scenes_hloc/weights/): the base
+    # pre-trained on the rendered rooms of synth_indoor, at the long side it matched best at (validation pairs of
+    # synth_indoor, AUC@10 61.0 / 66.1 / 69.0 at 640 / 960 / 1280, for 0.7 / 2.0 / 5.4 s a pair); and the base
+    # after the demo's SCENES fine-tuning on one rendered hall (synth_drone), a specialist of that hall, at 640
     # where the demo measured its gains
     "scenes_base": {
         "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt"),
                   "min_long_side": 960},
         "preprocessing": {"grayscale": True, "resize_max": 960},
     },
-    "scenes": {
-        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes.pt"),
-                  "min_long_side": 640},
+    "scenes_synth_drone": {
+        "model": {"name": "matchformer", "variant": "mini_la",
+                  "weights": str(PACKAGED_WEIGHTS / "scenes_synth_drone.pt"), "min_long_side": 640},
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
     "sift": {
@@ -81,6 +81,9 @@ confs = {
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
 }
+# the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
+# fine-tune (on real photographs the base beats the drone-hall specialist: benchmarks/bench_real.py)
+confs["scenes"] = copy.deepcopy(confs["scenes_base"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:

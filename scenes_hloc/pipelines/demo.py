@@ -126,7 +126,7 @@ def pictures(output, drone, pair, weights, settings):
 
 def reconstruct(output, drone, pairs, weights, settings):
     """hloc-format dense matching of the test pairs, then pycolmap SfM of the test images."""
-    conf_dense = copy.deepcopy(match_dense.confs["scenes"])
+    conf_dense = copy.deepcopy(match_dense.confs["scenes_base"])
     conf_dense["model"].update(weights=str(weights), **settings["matcher"])
     sfm = output / "sfm"
     features, matches = match_dense.main(conf_dense, pairs, drone / "images", export_dir=sfm)

@@ -1,0 +1,108 @@
+"""Every shipped conf and the peers on the real posed collections the package assembles from packaged data.
+
+    python benchmarks/bench_real.py --opencv-data DIR [--output outputs/bench_real] [--confs CONF ...]
+                                    [--weights CONF=PATH ...] [--device cpu] [--threads N]
+
+Collections (built once into --output and reused; each module says where its photographs come from):
+- ``opencv_stereo`` (``scenes_hloc/data/stereo_rig.py``): 13 photographed pairs of a calibrated stereo rig,
+  OpenCV's sample data (Apache-2.0 / BSD-3-Clause; Debian package ``opencv-doc``, folder examples/data), given
+  as ``--opencv-data``.
+They are test collections: no training and no choice of a setting uses them. Scores come from
+``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error, precision at 5e-4 in
+normalised coordinates); a conf's scores on a collection are kept in ``--output/COLLECTION/CONF.json`` and read
+back on a rerun. Prints one table and writes ``results.md``, ``results.json`` and ``results.png`` (AUC@10).
+"""
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+import torch
+
+from bench_matchers import TimedMatching, build_error, parse_weights
+from scenes_hloc import evaluate
+from scenes_hloc.data import stereo_rig
+from scenes_hloc.io import atomic_write
+from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.viz import plot_bars
+
+DEFAULT_CONFS = ["sift", "scenes", "scenes_synth_drone", "xfeat", "xfeat+lighterglue", "disk+lightglue",
+                 "aliked+lightglue"]
+
+
+def collections(args):
+    """{name: folder with images/, sparse/, pairs.txt} of every collection whose source was given."""
+    found = {}
+    if args.opencv_data:
+        found["opencv_stereo"] = stereo_rig.main(args.opencv_data, args.output / "opencv_stereo", "opencv_stereo")
+    if not found:
+        raise SystemExit("No collection to score: give --opencv-data (OpenCV's samples/data folder).")
+    return found
+
+
+def score(folder, name, weights, args):
+    """evaluate's summary of conf ``name`` on the collection in ``folder`` (cached), with time per pair."""
+    cache = folder / "scores" / f"{name}.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    timer = TimedMatching(evaluate.match_image_pair, args.device)
+    evaluate.match_image_pair = timer
+    try:
+        results = evaluate.main(folder / "images", folder / "sparse", folder / "pairs.txt", conf=name,
+                                weights=weights, device=args.device)
+    finally:
+        evaluate.match_image_pair = timer.match_image_pair
+    summary = {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
+    summary.update(matches=statistics.mean(row["n_matches"] for row in results["pairs"]),
+                   seconds_per_pair=timer.per_pair(), weights=weights)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(cache) as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--opencv-data", type=Path, help="OpenCV's samples/data folder (left01.jpg, ...)")
+    parser.add_argument("--output", type=Path, default=Path("outputs/bench_real"))
+    parser.add_argument("--confs", nargs="+", default=DEFAULT_CONFS)
+    parser.add_argument("--weights", nargs="+", default=[], metavar="CONF=PATH")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    weights = parse_weights(args.weights)
+    folders = collections(args)
+
+    table, skipped = {}, []
+    for name in args.confs:
+        reason = build_error(name, weights.get(name), args.device)
+        if reason is not None:
+            skipped.append(f"skipped {name}: {reason}")
+            continue
+        table[name] = {collection: score(folder, name, weights.get(name), args)
+                       for collection, folder in folders.items()}
+
+    header = "| conf | " + " | ".join(f"{c} AUC@5 / 10 / 20, P" for c in folders) + " | mean AUC@10 |"
+    counts = ", ".join(f"{c} ({len(parse_pairs(f / 'pairs.txt'))} pairs)" for c, f in folders.items())
+    lines = [f"Real posed collections: {counts}", "", header, "|---" * (len(folders) + 2) + "|"]
+    for name, rows in table.items():
+        cells = [f"{r['auc@5']:.1f} / **{r['auc@10']:.1f}** / {r['auc@20']:.1f}, {r['precision']:.1f}"
+                 for r in rows.values()]
+        lines.append(f"| {name} | " + " | ".join(cells) +
+                     f" | {statistics.mean(r['auc@10'] for r in rows.values()):.1f} |")
+    text = "\n".join(lines + [""] + skipped) + "\n"
+    print("\n" + text)
+    args.output.mkdir(parents=True, exist_ok=True)
+    with atomic_write(args.output / "results.md") as tmp:
+        tmp.write_text(text)
+    with atomic_write(args.output / "results.json") as tmp:
+        tmp.write_text(json.dumps({"collections": {c: str(f) for c, f in folders.items()}, "scores": table}, indent=2))
+    plot_bars(args.output / "results.png", {name: {c: r["auc@10"] for c, r in rows.items()}
+                                            for name, rows in table.items()},
+              title="relative-pose AUC@10 on real posed collections (benchmarks/bench_real.py)")
+
+
+if __name__ == "__main__":
+    main()
