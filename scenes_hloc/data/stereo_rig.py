@@ -154,5 +154,6 @@ def main(source, output, conf="opencv_stereo"):
     with atomic_write(output / "collection.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
     logger.info("Stereo collection %s: %d pairs, rig RMS %.3f px, board corners %.3f px (median) from their "
-                "epipolar lines.", output, len(lefts), rig["rms_px"]["rig"], summary["corner_epipolar_error_px"]["median"])
+                "epipolar lines.", output, len(lefts), rig["rms_px"]["rig"],
+                summary["corner_epipolar_error_px"]["median"])
     return output
