@@ -1,21 +1,17 @@
 """Every shipped conf and the peers on the real posed collections the package assembles from packaged data.
 
-    python benchmarks/bench_real.py [--opencv-data DIR] [--visp-data DIR] [--split test|val]
+    python benchmarks/bench_real.py --opencv-data DIR
                                     [--output outputs/bench_real] [--confs CONF ...] [--weights CONF=PATH ...]
                                     [--device cpu] [--threads N]
 
 Collections (built once into --output and reused; each module says where its photographs come from):
-- test: ``opencv_stereo`` (``scenes_hloc/data/stereo_rig.py``): 13 photographed pairs of a calibrated stereo rig,
-  OpenCV's sample data (Apache-2.0 / BSD-3-Clause; Debian package ``opencv-doc``, folder examples/data), given
-  as ``--opencv-data``; ``visp_cube`` (``scenes_hloc/data/video_sfm.py``): frames of a hand-held video around a
-  cube on a desk, posed by COLMAP, from ViSP's dataset (GPL-2; Debian package ``visp-images-data``, folder
-  ViSP-images), given as ``--visp-data``;
-- val: ``visp_mire`` (the same module and source): frames of a camera moving towards a target before posters.
-Test collections are never used for training or for choosing a setting; the validation one is for choices.
+``opencv_stereo`` (``scenes_hloc/data/stereo_rig.py``): 13 photographed pairs of a calibrated stereo rig,
+OpenCV's sample data (Apache-2.0 / BSD-3-Clause; Debian package ``opencv-doc``, folder examples/data), given as
+``--opencv-data``. It is a test collection: no training and no choice of a setting uses it.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
 ``--output/COLLECTION/scores/CONF.json`` and read back on a rerun. Prints one table and writes
-``results-SPLIT.md``, ``results-SPLIT.json`` and ``results-SPLIT.png`` (AUC@10).
+``results.md``, ``results.json`` and ``results.png`` (AUC@10).
 """
 import argparse
 import json
@@ -26,7 +22,7 @@ import torch
 
 from bench_matchers import TimedMatching, build_error, parse_weights
 from scenes_hloc import evaluate
-from scenes_hloc.data import stereo_rig, video_sfm
+from scenes_hloc.data import stereo_rig
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.viz import plot_bars
@@ -35,22 +31,18 @@ DEFAULT_CONFS = ["sift", "scenes", "scenes_synth_drone", "xfeat", "xfeat+lighter
                  "aliked+lightglue"]
 
 
-# collection: (split, the option naming its source, builder)
+# collection: (the option naming its source, builder)
 COLLECTIONS = {
-    "opencv_stereo": ("test", "opencv_data", stereo_rig.main),
-    "visp_cube": ("test", "visp_data", video_sfm.main),
-    "visp_mire": ("val", "visp_data", video_sfm.main),
+    "opencv_stereo": ("opencv_data", stereo_rig.main),
 }
 
 
 def collections(args):
-    """{name: folder with images/, sparse/, pairs.txt} of the split's collections whose source was given."""
+    """{name: folder with images/, sparse/, pairs.txt} of the collections whose source was given."""
     found = {name: build(getattr(args, option), args.output / name, name)
-             for name, (split, option, build) in COLLECTIONS.items()
-             if split == args.split and getattr(args, option) is not None}
+             for name, (option, build) in COLLECTIONS.items() if getattr(args, option) is not None}
     if not found:
-        raise SystemExit(f"No {args.split} collection to score: give --opencv-data (OpenCV's samples/data folder) "
-                         f"and/or --visp-data (the ViSP-images folder).")
+        raise SystemExit("No collection to score: give --opencv-data (OpenCV's samples/data folder).")
     return found
 
 
@@ -78,8 +70,6 @@ def score(folder, name, weights, args):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--opencv-data", type=Path, help="OpenCV's samples/data folder (left01.jpg, ...)")
-    parser.add_argument("--visp-data", type=Path, help="ViSP's dataset folder ViSP-images (mbt/, mire-2/, ...)")
-    parser.add_argument("--split", choices=["test", "val"], default="test")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_real"))
     parser.add_argument("--confs", nargs="+", default=DEFAULT_CONFS)
     parser.add_argument("--weights", nargs="+", default=[], metavar="CONF=PATH")
@@ -102,7 +92,7 @@ def main():
 
     header = "| conf | " + " | ".join(f"{c} AUC@5 / 10 / 20, P" for c in folders) + " | mean AUC@10 |"
     counts = ", ".join(f"{c} ({len(parse_pairs(f / 'pairs.txt'))} pairs)" for c, f in folders.items())
-    lines = [f"Real posed {args.split} collections: {counts}", "", header, "|---" * (len(folders) + 2) + "|"]
+    lines = [f"Real posed collections: {counts}", "", header, "|---" * (len(folders) + 2) + "|"]
     for name, rows in table.items():
         cells = [f"{r['auc@5']:.1f} / **{r['auc@10']:.1f}** / {r['auc@20']:.1f}, {r['precision']:.1f}"
                  for r in rows.values()]
@@ -111,11 +101,11 @@ def main():
     text = "\n".join(lines + [""] + skipped) + "\n"
     print("\n" + text)
     args.output.mkdir(parents=True, exist_ok=True)
-    with atomic_write(args.output / f"results-{args.split}.md") as tmp:
+    with atomic_write(args.output / "results.md") as tmp:
         tmp.write_text(text)
-    with atomic_write(args.output / f"results-{args.split}.json") as tmp:
+    with atomic_write(args.output / "results.json") as tmp:
         tmp.write_text(json.dumps({"collections": {c: str(f) for c, f in folders.items()}, "scores": table}, indent=2))
-    plot_bars(args.output / f"results-{args.split}.png", {name: {c: r["auc@10"] for c, r in rows.items()}
+    plot_bars(args.output / "results.png", {name: {c: r["auc@10"] for c, r in rows.items()}
                                             for name, rows in table.items()},
               title="relative-pose AUC@10 on real posed collections (benchmarks/bench_real.py)")
 

@@ -108,12 +108,6 @@ def _prepare_stereo_rig(args):
     print(f"Wrote the posed stereo collection to {output}")
 
 
-def _prepare_video(args):
-    from .data import video_sfm
-    output = video_sfm.main(args.source, args.output, args.collection)
-    print(f"Wrote the posed video collection to {output}")
-
-
 def _optional_int(value):
     return None if value.lower() == "none" else int(value)
 
@@ -338,16 +332,6 @@ def build_parser():
     prep.add_argument("--output", type=Path, required=True)
     prep.add_argument("--collection", choices=sorted(stereo_rig.confs), default="opencv_stereo")
     prep.set_defaults(run=_prepare_stereo_rig)
-
-    from .data import video_sfm
-    prep = commands.add_parser(
-        "prepare-video", help="a video of a static scene -> posed collection of real frames (COLMAP SfM poses)",
-        description="Keep every n-th frame, reconstruct them with COLMAP (SIFT), undistort them and write a COLMAP "
-                    "model and evaluation pairs (README: real posed collections).")
-    prep.add_argument("--source", type=Path, required=True, help="folder of the frames (visp_*: ViSP-images)")
-    prep.add_argument("--output", type=Path, required=True)
-    prep.add_argument("--collection", choices=sorted(video_sfm.confs), default="visp_cube")
-    prep.set_defaults(run=_prepare_video)
     return parser
 
 
