@@ -69,23 +69,33 @@ def parse_weights(items):
     return weights
 
 
+def add_matcher_arguments(parser):
+    """The options every matcher benchmark takes: --weights, --device, --threads."""
+    parser.add_argument("--weights", nargs="+", default=[], metavar="CONF=PATH")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def matcher_setup(args, names):
+    """Apply --threads, refuse unknown conf ``names``; returns {conf: weights} from --weights."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    unknown = [name for name in names if name not in confs]
+    if unknown:
+        raise SystemExit(f"Unknown confs {unknown}; available: {', '.join(sorted(confs))}")
+    return parse_weights(args.weights)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--images", required=True)
     parser.add_argument("--model", required=True, help="COLMAP model with the poses")
     parser.add_argument("--pairs", required=True)
     parser.add_argument("--confs", nargs="+", default=None, help="default: every conf that builds here")
-    parser.add_argument("--weights", nargs="+", default=[], metavar="CONF=PATH")
     parser.add_argument("--epi-threshold", type=float, default=5e-4, help="5e-4 indoor, 1e-4 outdoor")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_matcher_arguments(parser)
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    weights = parse_weights(args.weights)
-    unknown = [name for name in args.confs or [] if name not in confs]
-    if unknown:
-        raise SystemExit(f"Unknown confs {unknown}; available: {', '.join(sorted(confs))}")
+    weights = matcher_setup(args, args.confs or [])
 
     rows, skipped = [], []
     for name in args.confs or sorted(confs):

@@ -18,9 +18,8 @@ import json
 import statistics
 from pathlib import Path
 
-import torch
 
-from bench_matchers import TimedMatching, build_error, parse_weights
+from bench_matchers import TimedMatching, add_matcher_arguments, build_error, matcher_setup
 from scenes_hloc import evaluate
 from scenes_hloc.data import stereo_rig
 from scenes_hloc.io import atomic_write
@@ -72,13 +71,9 @@ def main():
     parser.add_argument("--opencv-data", type=Path, help="OpenCV's samples/data folder (left01.jpg, ...)")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_real"))
     parser.add_argument("--confs", nargs="+", default=DEFAULT_CONFS)
-    parser.add_argument("--weights", nargs="+", default=[], metavar="CONF=PATH")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_matcher_arguments(parser)
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    weights = parse_weights(args.weights)
+    weights = matcher_setup(args, args.confs)
     folders = collections(args)
 
     table, skipped = {}, []
