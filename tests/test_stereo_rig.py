@@ -96,3 +96,12 @@ def test_unequal_left_and_right_counts_are_refused(tmp_path):
     (source / "right03.jpg").unlink()
     with pytest.raises(ValueError, match=r"found 3 and 2"):
         stereo_rig.main(source, tmp_path / "collection")
+
+
+def test_an_image_of_another_size_is_named(tmp_path):
+    source = write_rig(tmp_path / "photos", count=3)
+    image = cv2.imread(str(source / "left02.jpg"))
+    cv2.imwrite(str(source / "left02.jpg"), cv2.resize(image, (320, 240)))
+    with pytest.raises(ValueError, match=r"left02\.jpg: size \(320, 240\), expected \(640, 480\) like left01\.jpg"):
+        stereo_rig.main(source, tmp_path / "collection")
+    assert not (tmp_path / "collection").exists()

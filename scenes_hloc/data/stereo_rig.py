@@ -16,9 +16,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from .. import logger
+from ..geometry import epipolar_line_distance, fundamental_from_pose
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
@@ -82,14 +84,12 @@ def undistorted_camera(K, dist, size):
 
 
 def epipolar_errors_px(points0, points1, K0, K1, R, t):
-    """Symmetric point-to-epipolar-line distances (px) of pinhole points under the pose (R, t)."""
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(K1).T @ tx @ R @ np.linalg.inv(K0)
-    h0, h1 = (np.concatenate([p, np.ones((len(p), 1))], axis=1) for p in (points0, points1))
-    lines1, lines0 = h0 @ F.T, h1 @ F
-    d1 = np.abs(np.sum(lines1 * h1, axis=1)) / np.linalg.norm(lines1[:, :2], axis=1)
-    d0 = np.abs(np.sum(lines0 * h0, axis=1)) / np.linalg.norm(lines0[:, :2], axis=1)
-    return (d0 + d1) / 2
+    """Per point pair, the larger of its two point-to-epipolar-line distances (px) under the pose (R, t)."""
+    points0, points1, K0, K1, R, t = (torch.as_tensor(np.asarray(a, dtype=np.float64))
+                                      for a in (points0, points1, K0, K1, R, t))
+    F = fundamental_from_pose(K0, K1, R, t)
+    return torch.maximum(epipolar_line_distance(points0, points1, F),
+                         epipolar_line_distance(points1, points0, F.T)).numpy()
 
 
 def main(source, output, conf="opencv_stereo"):
@@ -113,8 +113,10 @@ def main(source, output, conf="opencv_stereo"):
         for path, image in zip((left, right), pair):
             if image is None:
                 raise ValueError(f"{path}: not a readable image.")
-            if image.shape != pair[0].shape:
-                raise ValueError(f"{path}: size {image.shape[::-1]}, expected {pair[0].shape[::-1]} like {left.name}.")
+            first = images[0][0] if images else pair[0]
+            if image.shape != first.shape:
+                raise ValueError(f"{path}: size {image.shape[::-1]}, expected {first.shape[::-1]} like "
+                                 f"{lefts[0].name} (one rig, one image size).")
         found = [find_corners(image, conf["board"]) for image in pair]
         for path, points in zip((left, right), found):
             if points is None:
