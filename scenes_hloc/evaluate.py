@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from . import logger
 from .config import check_number
-from .geometry import (epipolar_line_distance, essential_from_pose, estimate_relative_pose, pose_auc, pose_error,
+from .geometry import (epipolar_errors, essential_from_pose, estimate_relative_pose, pose_auc, pose_error,
                        relative_pose, symmetric_epipolar_distance)
 from .io import atomic_write
 from .io.colmap import posed_images, read_model, undistort_keypoints
@@ -211,13 +211,6 @@ def main(image_dir, model, pairs, features=None, matches=None, conf=None, weight
 
 
 AGREEMENT_KEYS = ("n_pairs", "agreement", "inliers", "inlier_ratio", "matches", "median_error_px")
-
-
-def epipolar_errors(kpts0, kpts1, F):
-    """Per match [M], the larger of its two point-to-epipolar-line distances (px) under F (x1ᵀ F x0 = 0)."""
-    F = torch.as_tensor(F, dtype=torch.float64)
-    kpts0, kpts1 = (torch.as_tensor(k, dtype=torch.float64).reshape(-1, 2) for k in (kpts0, kpts1))
-    return torch.maximum(epipolar_line_distance(kpts0, kpts1, F), epipolar_line_distance(kpts1, kpts0, F.T)).numpy()
 
 
 def agreement_row(kpts0, kpts1, F, threshold, min_inliers):

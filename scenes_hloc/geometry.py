@@ -38,6 +38,13 @@ def epipolar_line_distance(kpts0, kpts1, F):
     return left_to_right_epipolar_distance(kpts0, kpts1, F)
 
 
+def epipolar_errors(kpts0, kpts1, F):
+    """Per match [M], the larger of its two point-to-epipolar-line distances (px) under F (x1ᵀ F x0 = 0)."""
+    F = torch.as_tensor(F, dtype=torch.float64)
+    kpts0, kpts1 = (torch.as_tensor(k, dtype=torch.float64).reshape(-1, 2) for k in (kpts0, kpts1))
+    return torch.maximum(epipolar_line_distance(kpts0, kpts1, F), epipolar_line_distance(kpts1, kpts0, F.T)).numpy()
+
+
 def normalize_keypoints(kpts, K):
     """Pixel keypoints [*, N, 2] to normalised camera coordinates with intrinsics K [*, 3, 3]."""
     focal = torch.stack([K[..., 0, 0], K[..., 1, 1]], -1)[..., None, :]

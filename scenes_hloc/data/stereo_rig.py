@@ -20,7 +20,7 @@ import torch
 from tqdm import tqdm
 
 from .. import logger
-from ..geometry import epipolar_line_distance, fundamental_from_pose
+from ..geometry import epipolar_errors, fundamental_from_pose
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
@@ -83,15 +83,6 @@ def undistorted_camera(K, dist, size):
     return K_new, maps
 
 
-def epipolar_errors_px(points0, points1, K0, K1, R, t):
-    """Per point pair, the larger of its two point-to-epipolar-line distances (px) under the pose (R, t)."""
-    points0, points1, K0, K1, R, t = (torch.as_tensor(np.asarray(a, dtype=np.float64))
-                                      for a in (points0, points1, K0, K1, R, t))
-    F = fundamental_from_pose(K0, K1, R, t)
-    return torch.maximum(epipolar_line_distance(points0, points1, F),
-                         epipolar_line_distance(points1, points0, F.T)).numpy()
-
-
 def main(source, output, conf="opencv_stereo"):
     """Build the posed collection ``conf`` (a name of ``confs`` or a dict like one) from the folder ``source``.
 
@@ -132,6 +123,8 @@ def main(source, output, conf="opencv_stereo"):
     K0, maps0 = undistorted_camera(rig["K0"], rig["dist0"], size)
     K1, maps1 = undistorted_camera(rig["K1"], rig["dist1"], size)
 
+    # the corners' distances (px) to their epipolar lines under the written cameras and rig pose
+    F = fundamental_from_pose(*(torch.as_tensor(np.asarray(a, dtype=np.float64)) for a in (K0, K1, rig["R"], rig["t"])))
     names, Ks, Rs, ts, errors = [], [], [], [], []
     (output / "images").mkdir(parents=True, exist_ok=True)
     for (left, right), pair, found, board_R, board_t in zip(zip(lefts, rights), images, corners,
@@ -144,7 +137,7 @@ def main(source, output, conf="opencv_stereo"):
         ts += [board_t, rig["R"] @ board_t + rig["t"]]
         undistorted = [cv2.undistortPoints(points.reshape(-1, 1, 2), rig[f"K{i}"], rig[f"dist{i}"],
                                            P=K).reshape(-1, 2) for i, (points, K) in enumerate(zip(found, (K0, K1)))]
-        errors.append(epipolar_errors_px(*undistorted, K0, K1, rig["R"], rig["t"]))
+        errors.append(epipolar_errors(*undistorted, F))
     write_posed_model(output / "sparse", names, Ks, Rs, ts, [size] * len(names))
     write_pairs(output / "pairs.txt", [(names[i], names[i + 1]) for i in range(0, len(names), 2)])
     errors = np.concatenate(errors)

@@ -38,7 +38,7 @@ import torch
 from .. import config as config_io
 from .. import evaluate, extract_global, logger, match_dense, pairs_from_retrieval, reconstruction
 from ..data.depth import relative_transform
-from ..geometry import fundamental_from_pose
+from ..geometry import epipolar_errors, fundamental_from_pose
 from ..io import atomic_write, exclusive
 from ..io.colmap import posed_images, read_model
 from ..io.pairs import parse_pairs, unique_unordered, write_pairs
@@ -220,7 +220,7 @@ def match_picture(path, image_dir, pair, F, matcher_conf, weights, threshold, ti
     image0, image1 = (read_image(Path(image_dir) / name) for name in pair)
     conf = get_conf(matcher_conf, weights=str(weights))
     kpts0, kpts1, _ = match_image_pair(load_model(conf["model"]), image0, image1, conf["preprocessing"])
-    plot_matches(path, image0, image1, kpts0, kpts1, evaluate.epipolar_errors(kpts0, kpts1, F), threshold, title=title)
+    plot_matches(path, image0, image1, kpts0, kpts1, epipolar_errors(kpts0, kpts1, F), threshold, title=title)
 
 
 def report_table(rows):
