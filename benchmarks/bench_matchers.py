@@ -48,12 +48,13 @@ class TimedMatching:
         return statistics.median(timed)
 
 
-def run(name, args, weights):
-    timer = TimedMatching(evaluate.match_image_pair, args.device)
+def run(name, images, model, pairs, weights, device, epi_threshold=5e-4):
+    """evaluate.main of conf ``name`` on a posed collection, and its median seconds of matching per pair."""
+    timer = TimedMatching(evaluate.match_image_pair, device)
     evaluate.match_image_pair = timer
     try:
-        results = evaluate.main(args.images, args.model, args.pairs, conf=name, weights=weights,
-                                epi_threshold=args.epi_threshold, device=args.device)
+        results = evaluate.main(images, model, pairs, conf=name, weights=weights, epi_threshold=epi_threshold,
+                                device=device)
     finally:
         evaluate.match_image_pair = timer.match_image_pair
     return results, timer.per_pair()
@@ -103,7 +104,8 @@ def main():
         if reason is not None:
             skipped.append((name, reason))
             continue
-        results, seconds = run(name, args, weights.get(name))
+        results, seconds = run(name, args.images, args.model, args.pairs, weights.get(name), args.device,
+                               args.epi_threshold)
         matches = statistics.mean(row["n_matches"] for row in results["pairs"])
         rows.append(f"| {name} | {results['auc@5']:.1f} | {results['auc@10']:.1f} | {results['auc@20']:.1f} "
                     f"| {results['precision']:.1f} | {matches:.0f} | {1000 * seconds:.0f} |")

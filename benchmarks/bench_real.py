@@ -18,9 +18,7 @@ import json
 import statistics
 from pathlib import Path
 
-
-from bench_matchers import TimedMatching, add_matcher_arguments, build_error, matcher_setup
-from scenes_hloc import evaluate
+from bench_matchers import add_matcher_arguments, build_error, matcher_setup, run
 from scenes_hloc.data import stereo_rig
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
@@ -30,36 +28,15 @@ DEFAULT_CONFS = ["sift", "scenes", "scenes_synth_drone", "xfeat", "xfeat+lighter
                  "aliked+lightglue"]
 
 
-# collection: (the option naming its source, builder)
-COLLECTIONS = {
-    "opencv_stereo": ("opencv_data", stereo_rig.main),
-}
-
-
-def collections(args):
-    """{name: folder with images/, sparse/, pairs.txt} of the collections whose source was given."""
-    found = {name: build(getattr(args, option), args.output / name, name)
-             for name, (option, build) in COLLECTIONS.items() if getattr(args, option) is not None}
-    if not found:
-        raise SystemExit("No collection to score: give --opencv-data (OpenCV's samples/data folder).")
-    return found
-
-
 def score(folder, name, weights, args):
     """evaluate's summary of conf ``name`` on the collection in ``folder`` (cached), with time per pair."""
     cache = folder / "scores" / f"{name}.json"
     if cache.exists():
         return json.loads(cache.read_text())
-    timer = TimedMatching(evaluate.match_image_pair, args.device)
-    evaluate.match_image_pair = timer
-    try:
-        results = evaluate.main(folder / "images", folder / "sparse", folder / "pairs.txt", conf=name,
-                                weights=weights, device=args.device)
-    finally:
-        evaluate.match_image_pair = timer.match_image_pair
+    results, seconds = run(name, folder / "images", folder / "sparse", folder / "pairs.txt", weights, args.device)
     summary = {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
     summary.update(matches=statistics.mean(row["n_matches"] for row in results["pairs"]),
-                   seconds_per_pair=timer.per_pair(), weights=weights)
+                   seconds_per_pair=seconds, weights=weights)
     cache.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(cache) as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
@@ -68,13 +45,14 @@ def score(folder, name, weights, args):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--opencv-data", type=Path, help="OpenCV's samples/data folder (left01.jpg, ...)")
+    parser.add_argument("--opencv-data", type=Path, required=True,
+                        help="OpenCV's samples/data folder (left01.jpg, ...)")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_real"))
     parser.add_argument("--confs", nargs="+", default=DEFAULT_CONFS)
     add_matcher_arguments(parser)
     args = parser.parse_args()
     weights = matcher_setup(args, args.confs)
-    folders = collections(args)
+    folders = {"opencv_stereo": stereo_rig.main(args.opencv_data, args.output / "opencv_stereo", "opencv_stereo")}
 
     table, skipped = {}, []
     for name in args.confs:
