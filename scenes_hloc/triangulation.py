@@ -10,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import torch
 from tqdm import tqdm
 
 from . import logger
+from .geometry import epipolar_line_distance
 from .io.h5 import open_h5, read_matches
 from .io.pairs import parse_pairs, unique_unordered
 
@@ -75,16 +77,6 @@ def import_matches(image_ids, database_path, pairs_path, matches_path, min_match
     return pairs
 
 
-def epipolar_errors(cam1_from_cam0, points0, points1):
-    """Point-to-epipolar-line distances in both images (normalised camera coordinates)."""
-    E = pycolmap.essential_matrix_from_pose(cam1_from_cam0)
-    points0 = np.concatenate([points0, np.ones((len(points0), 1))], 1)
-    points1 = np.concatenate([points1, np.ones((len(points1), 1))], 1)
-    lines1, lines0 = points0 @ E.T, points1 @ E
-    distance = np.abs(np.sum(points1 * lines1, axis=1))
-    return distance / np.linalg.norm(lines0[:, :2], axis=1), distance / np.linalg.norm(lines1[:, :2], axis=1)
-
-
 def estimation_and_geometric_verification(database_path, pairs_path):
     """COLMAP's RANSAC verification (sets configurations itself)."""
     logger.info("Performing geometric verification of the matches...")
@@ -112,8 +104,11 @@ def geometric_verification(image_ids, reference, database_path, features_path, p
             image0, image1 = reference.images[id0], reference.images[id1]
             camera0, camera1 = reference.cameras[image0.camera_id], reference.cameras[image1.camera_id]
             cam1_from_cam0 = image1.cam_from_world() * image0.cam_from_world().inverse()
-            errors0, errors1 = epipolar_errors(cam1_from_cam0, keypoints[name0][matches[:, 0]],
-                                               keypoints[name1][matches[:, 1]])
+            E = torch.from_numpy(pycolmap.essential_matrix_from_pose(cam1_from_cam0))
+            points0, points1 = (torch.from_numpy(keypoints[name][idx]) for name, idx in (
+                (name0, matches[:, 0]), (name1, matches[:, 1])))
+            errors0 = epipolar_line_distance(points1, points0, E.T).numpy()  # normalised camera coordinates
+            errors1 = epipolar_line_distance(points0, points1, E).numpy()
             valid = ((errors0 <= camera0.cam_from_img_threshold(noise[name0] * max_error))
                      & (errors1 <= camera1.cam_from_img_threshold(noise[name1] * max_error)))
             db.write_two_view_geometry(id0, id1, pycolmap.TwoViewGeometry(

@@ -44,6 +44,10 @@ def test_triangulation_writes_configured_geometries(matched):
     with pycolmap.Database.open(m["work"] / "tri" / "database.db") as db:
         _, geometries = db.read_two_view_geometries()
     assert geometries and all(g.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED for g in geometries)
+    # the pose-based check keeps most SIFT matches of a rendered scene and drops some (4 px from a line)
+    raw = sum(len(triangulation.read_matches(m["matches"], a, b)[0]) for a, b in triangulation.parse_pairs(m["pairs"]))
+    kept = sum(len(g.inlier_matches) for g in geometries)
+    assert 0.5 * raw < kept < raw
     for kwargs in ({"estimate_two_view_geometries": True}, {"skip_geometric_verification": True}):
         other = triangulation.main(m["work"] / "tri_other", m["work"] / "reference", m["images"], m["pairs"],
                                    m["features"], m["matches"], **kwargs)
