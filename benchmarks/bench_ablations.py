@@ -29,7 +29,7 @@ def main():
     parser.add_argument("--split", choices=["test", "val"], default="test")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_ablations"))
     args = parser.parse_args()
-    rows = ("base", "bn_adapt", "scenes_pose", *(f"scenes_pose_{name}" for name in demo.ABLATIONS))
+    rows = ("base", "bn_adapt", "scenes_pose", *FINDINGS)
     _, summary = demo.run_seeds(args.output, args.seeds, rows, {"split": args.split})
     print(f"ablations on the {args.split} split, {demo.conf['test_pairs']} pairs per seed")
     print(demo.seeds_table(summary))

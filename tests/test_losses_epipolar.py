@@ -1,5 +1,6 @@
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -142,3 +143,108 @@ def test_fine_loss_within_reach_ignores_matches_refinement_cannot_fix():
     everything = fine_epipolar_loss(points0, refined, F, batch, {"fine_within_reach": False}, coarse, reach=8.0)
     assert within.item() == pytest.approx(1.0, abs=1e-6)
     assert everything.item() == pytest.approx(18.5, abs=1e-6)
+
+
+def _posed_pair(seed, width=64, height=48):
+    """(K, R, t) in float64 tensors with a batch dimension: a random relative pose between two cameras;
+    seed -1: camera 1 turned 75° and moved sideways and back, so that part of camera 0's near field lies
+    behind it (both ends of a segment bounded by camera 1's plane occur)."""
+    K = intrinsics(focal=50.0, width=width, height=height)
+    if seed == -1:
+        R = cv2.Rodrigues(np.array([0.0, math.radians(75), 0.0]))[0]
+        return torch.from_numpy(K)[None], torch.from_numpy(R)[None], torch.tensor([[-1.0, 0.1, 0.5]], dtype=torch.float64)
+    rng = np.random.default_rng(seed)
+    (R0, t0), (R1, t1) = random_pose(rng, 20, 1.0), random_pose(rng, 20, 1.0)
+    R, t = relative_pose(*(torch.from_numpy(x)[None] for x in (R0, t0, R1, t1)))
+    return torch.from_numpy(K)[None], R, t
+
+
+def _brute_force_segment_distances(K, R, t, point0, points1, depth_range):
+    """Distances [S] of points1 [S, 2] to the image1 curve of point0's ray over depths in range and in front of
+    camera 1, as a polyline of 4000 log-spaced inverse depths (exact up to the ends: the curve is a straight
+    segment, traversed monotonically)."""
+    near, far = depth_range
+    lo, hi = 1 / far if np.isfinite(far) else 1e-6, 1 / near if near > 0 else 1e6
+    inverse = np.concatenate([[0.0] if not np.isfinite(far) else [], np.geomspace(lo, hi, 4000)])
+    ray = np.linalg.inv(K) @ np.array([*point0, 1.0])
+    homogeneous = (K @ R @ ray)[None] + inverse[:, None] * (K @ t)[None]
+    valid = homogeneous[:, 2] > 1e-9
+    curve = homogeneous[valid, :2] / homogeneous[valid, 2:]
+    if len(curve) < 2:
+        return np.full(len(points1), math.inf)
+    a, b = curve[:-1][None], curve[1:][None]  # [1, P, 2]
+    offset = points1[:, None] - a
+    along = np.clip((offset * (b - a)).sum(-1) / np.maximum(((b - a) ** 2).sum(-1), 1e-18), 0, 1)
+    return np.linalg.norm(offset - along[..., None] * (b - a), axis=-1).min(1)
+
+
+@pytest.mark.parametrize("depth_range", [None, [2.0, 6.0]])
+def test_segment_mask_is_the_positive_depth_part_of_the_line(depth_range):
+    hw, cell = (6, 8), (8.0, 8.0)
+    points = grid_points(hw, cell, dtype=torch.float64).numpy()
+    tolerance = math.sqrt(2) * 4
+    removed = 0
+    for seed in (-1, 0, 1, 2, 3):
+        K, R, t = _posed_pair(seed)
+        F = fundamental_from_pose(K, K, R, t)
+        conf = {"segment": True, "depth_range": depth_range}
+        segment = epipolar_cell_mask(F, hw, hw, cell, cell, pose=(K, K, R, t), conf=conf)[0].numpy()
+        line = epipolar_cell_mask(F, hw, hw, cell, cell)[0].numpy()
+        assert (segment <= line).all()
+        removed += (line & ~segment).sum()
+        for i in range(len(points)):
+            distances = _brute_force_segment_distances(K[0].numpy(), R[0].numpy(), t[0].numpy(), points[i], points,
+                                                       depth_range or (0.0, math.inf))
+            clear = np.abs(distances - tolerance) > 0.05  # not on the tolerance's edge
+            assert (segment[i] == (distances <= tolerance))[clear].all(), (seed, i)
+    assert removed > 0
+
+
+def test_segment_keeps_the_cell_of_every_true_match_in_range():
+    hw, cell = (6, 8), (8.0, 8.0)
+    points = grid_points(hw, cell, dtype=torch.float64)
+    rng = np.random.default_rng(0)
+    kept = 0
+    for seed in range(6):
+        K, R, t = _posed_pair(seed)
+        F = fundamental_from_pose(K, K, R, t)
+        segment = epipolar_cell_mask(F, hw, hw, cell, cell, pose=(K, K, R, t),
+                                     conf={"segment": True, "depth_range": [3.0, 8.0]})[0]
+        for i in range(len(points)):
+            depth = rng.uniform(3.0, 8.0)
+            ray = torch.linalg.inv(K[0]) @ torch.tensor([*points[i], 1.0], dtype=torch.float64)
+            camera1 = R[0] @ (depth * ray) + t[0]
+            if camera1[2] <= 0:
+                continue
+            x1 = (K[0] @ camera1)[:2] / camera1[2]
+            j = (points - x1).norm(dim=1).argmin()  # the nearest grid point is within θ·w/2 of the true match
+            if (points - x1).norm(dim=1).min() < 4:
+                assert segment[i, j], (seed, i)
+                kept += 1
+    assert kept > 20
+
+
+def test_propagated_band_matches_the_spread_under_pose_noise():
+    from scenes_hloc.data.pairs_dataset import perturb_pose
+    from scenes_hloc.losses.epipolar import line_distance_std, signed_line_distance
+    K, R, t = _posed_pair(3)
+    points0 = torch.tensor([[10.0, 12.0], [40.0, 30.0]], dtype=torch.float64)
+    points1 = torch.tensor([[20.0, 20.0], [50.0, 8.0], [5.0, 40.0]], dtype=torch.float64)
+    degrees = 0.3
+    predicted = line_distance_std(K, K, R, t, points0, points1, [math.radians(degrees)] * 2)[0]
+    rng = np.random.default_rng(0)
+    samples = []
+    for _ in range(3000):
+        R_noisy, t_noisy = perturb_pose(R[0].numpy(), t[0].numpy(), degrees, rng)
+        F = fundamental_from_pose(K, K, torch.from_numpy(R_noisy)[None], torch.from_numpy(t_noisy)[None])
+        samples.append(signed_line_distance(F, points0, points1)[0][0])
+    measured = torch.stack(samples).std(0)
+    assert predicted.min() > 0.05  # pixels: the noise does move the lines
+    assert torch.allclose(predicted, measured, rtol=0.1)
+    F = fundamental_from_pose(K, K, R, t)
+    conf = {"band": "propagated", "pose_sigma_deg": [2.0, 2.0]}
+    band = epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), pose=(K, K, R, t), conf=conf)
+    fixed = epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0))
+    assert (fixed <= band).all() and band.sum() > fixed.sum()
+    with pytest.raises(ValueError, match="supervising pose"):
+        epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), conf=conf)

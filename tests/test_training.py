@@ -209,6 +209,28 @@ def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
     assert all(torch.isfinite(p.grad).all() for p in network.parameters() if p.grad is not None)
 
 
+def test_segment_and_band_train_with_pose_supervision_only(indoor_320):
+    torch.manual_seed(0)
+    network, _, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
+    network.train()
+    batch = _pose_batch(indoor_320)
+    no_autocast = torch.autocast("cpu", enabled=False)
+    base = {**trainer.defaults["loss"], "lambda": 0.0}
+    plain, _ = trainer.training_loss(network, batch, base, no_autocast)
+    narrowed, _ = trainer.training_loss(network, batch, {**base, "segment": True, "depth_range": [0.5, 20.0],
+                                                         "band": "propagated", "pose_sigma_deg": [1.0, 1.0]},
+                                        no_autocast)
+    assert torch.isfinite(narrowed) and narrowed.item() != pytest.approx(plain.item())
+    narrowed.backward()
+    assert all(torch.isfinite(p.grad).all() for p in network.parameters() if p.grad is not None)
+    conf = _config(indoor_320, "unused", loss={"segment": True})
+    conf["data"]["train"] = [{"collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": "x.h5"}]
+    with pytest.raises(ConfigError, match=r"data\.train\[0\] is bootstrap-supervised"):
+        trainer.load_config(conf)
+    with pytest.raises(ConfigError, match="depth_range"):
+        trainer.load_config(_config(indoor_320, "unused", loss={"depth_range": [5.0, 1.0]}))
+
+
 def test_config_errors_name_the_file_and_key(tmp_path):
     path = tmp_path / "run.yaml"
     path.write_text("optim:\n  lr: 1.0e-4\n  lerning_rate: 3\ndata:\n  train: [{collection: x}]\n")

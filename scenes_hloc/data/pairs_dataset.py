@@ -139,6 +139,7 @@ class PairDataset(torch.utils.data.Dataset):
                 "scale0": torch.from_numpy(scale0), "scale1": torch.from_numpy(scale1), "names": (name0, name1)}
         K0 = K1 = np.eye(3)
         T = np.eye(4)
+        R_supervision, t_supervision = np.eye(3), np.zeros(3)  # the pose F is made from (none when bootstrapped)
         depth0, depth1 = np.zeros_like(image0), np.zeros_like(image1)
         if self.supervision == "bootstrap":
             F = fundamental_to_input(self.fundamentals[(name0, name1)], scale0, scale1)
@@ -157,5 +158,6 @@ class PairDataset(torch.utils.data.Dataset):
         item.update({"K0": torch.from_numpy(K0), "K1": torch.from_numpy(K1), "T_0to1": torch.from_numpy(T),
                      "depth0": torch.from_numpy(depth0), "depth1": torch.from_numpy(depth1),
                      "F": torch.from_numpy(F / np.linalg.norm(F)),
+                     "R_supervision": torch.from_numpy(R_supervision), "t_supervision": torch.from_numpy(t_supervision),
                      "epipolar": self.supervision in ("pose", "bootstrap"), "has_depth": self.supervision == "depth"})
         return item

@@ -5,11 +5,23 @@ convention. A coarse cell (row r, column c) is represented by its grid point (c�
 cell's top-left pixel, where LoFTR-family coarse matches sit and the fine windows are centred —
 with w = the cell width in pixels (input height / coarse height). F maps image0 to image1
 (x1ᵀ F x0 = 0) in these input pixels; the network's image0 is the coarse (unrefined) side.
+
+Beyond the paper (its conclusion's future work; both off by default), when the supervising relative pose
+(R, t) and the intrinsics K0, K1 of the inputs are known (pose supervision):
+- the **segment**: the match of x0 lies on the part of its epipolar line swept by depths in front of both
+  cameras (and within ``depth_range``), from the epipole K1·t (depth → 0) towards the vanishing point
+  K1·R·K0⁻¹·x0 (depth → ∞); candidate cells are those within θ·w/2 of that segment;
+- the **band**: the tolerance θ·w/2 widened per cell by ``band_k`` times the first-order standard deviation
+  of the point-to-line distance under the pose's uncertainty (``pose_sigma_deg``: the RMS angle of the
+  rotation error and of the translation-direction error, isotropic).
 """
 import math
 
 import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from kornia.geometry.epipolar import compute_correspond_epilines, left_to_right_epipolar_distance
+
+from ..geometry import fundamental_from_pose
 
 defaults = {
     "theta": math.sqrt(2),  # on-line radius in half cell widths: the line passes through the cell
@@ -21,6 +33,11 @@ defaults = {
     "fine_scale": 1.0,  # pixels: the transition of the robust fine losses
     "fine_within_reach": True,  # fine loss only on matches refinement can bring onto their line (False: paper)
     "lambda": 0.5,  # total = (1 - lambda) * coarse + lambda * fine
+    "segment": False,  # candidates near the positive-depth segment of the line only (needs pose supervision)
+    "depth_range": None,  # [near, far] in the model's units for the segment; None: (0, inf)
+    "band": "fixed",  # 'fixed' (θ·w/2) or 'propagated' (+ band_k·σ of the distance; needs pose supervision)
+    "band_k": 1.0,
+    "pose_sigma_deg": [1.0, 1.0],  # RMS rotation and translation-direction error of the supervising poses
 }
 
 
@@ -32,19 +49,115 @@ def grid_points(hw_c, cell_size, device=None, dtype=torch.float32):
     return torch.stack([xs.reshape(-1) * cell_size[0], ys.reshape(-1) * cell_size[1]], -1)
 
 
-def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, theta=defaults["theta"], mask1=None):
+def signed_line_distance(F, points0, points1):
+    """Signed distance [N, L, S] of points1 [S, 2] to the epipolar lines F·points0 of points0 [L, 2]; F: [N, 3, 3].
+    Also returns the unit-normal lines [N, L, 3]."""
+    lines = compute_correspond_epilines(points0.expand(len(F), -1, -1), F)  # [N, L, 3], unit normals
+    homogeneous1 = torch.cat([points1, torch.ones_like(points1[:, :1])], -1)
+    return lines @ homogeneous1.T, lines
+
+
+def segment_extent(lines, points0, K0, K1, R, t, depth_range=None):
+    """Where on its epipolar line the match of each image0 point can lie: (τ_min, τ_max) [N, L] in pixels along
+    the line direction u = (-b, a) of each unit line (a, b, c), τ = x·u.
+
+    lines: [N, L, 3] from ``signed_line_distance``; points0: [L, 2] pixels; K0, K1: [N, 3, 3]; R: [N, 3, 3],
+    t: [N, 3] (x1 = R x0 + t); depth_range: (near, far) depths in camera 0 (None: (0, ∞)). With s = 1/depth
+    the match is the homogeneous point m + s·n (m = K1·R·K0⁻¹·x0, n = K1·t), in front of camera 1 where its
+    third coordinate is positive; an end where that coordinate reaches 0 lies at infinity (τ = ±∞). A point
+    with no valid depth gets the empty extent (+∞, −∞).
+    """
+    near, far = (0.0, math.inf) if depth_range is None else (float(depth_range[0]), float(depth_range[1]))
+    rays = torch.cat([points0, torch.ones_like(points0[:, :1])], -1) @ torch.linalg.inv(K0).transpose(-1, -2)
+    m = rays @ (K1 @ R).transpose(-1, -2)  # [N, L, 3]
+    n = (K1 @ t[..., None])[..., 0][:, None, :].expand_as(m)  # [N, L, 3]
+    mz, nz = m[..., 2], n[..., 2]
+    inf = torch.full_like(mz, math.inf)
+    lo = torch.full_like(mz, 1 / far if far != math.inf else 0.0)
+    hi = torch.full_like(mz, 1 / near if near > 0 else math.inf)
+    horizon = -mz / nz.where(nz != 0, torch.ones_like(nz))  # s where the point crosses camera 1's plane
+    lo_at_horizon = (nz > 0) & (horizon >= lo)
+    hi_at_horizon = (nz < 0) & (horizon <= hi)
+    lo, hi = torch.where(lo_at_horizon, horizon, lo), torch.where(hi_at_horizon, horizon, hi)
+    empty = (lo >= hi) | ((nz == 0) & (mz <= 0))
+    u = torch.stack([-lines[..., 1], lines[..., 0]], -1)
+
+    def along(s, at_horizon):
+        point = torch.where(torch.isinf(s)[..., None], n, m + s.nan_to_num(posinf=0.0)[..., None] * n)
+        numerator = (point[..., :2] * u).sum(-1)
+        at_infinity = at_horizon | (point[..., 2] <= 0)
+        infinite = torch.where(numerator >= 0, inf, -inf)
+        return torch.where(at_infinity, infinite, numerator / point[..., 2].where(~at_infinity, torch.ones_like(s)))
+
+    tau_lo, tau_hi = along(lo, lo_at_horizon), along(hi, hi_at_horizon)
+    tau_min = torch.where(empty, inf, torch.minimum(tau_lo, tau_hi))
+    tau_max = torch.where(empty, -inf, torch.maximum(tau_lo, tau_hi))
+    return tau_min, tau_max
+
+
+def rotate_about(axis_angle, vectors):
+    """Rotation matrices [N, 3, 3] of axis-angle vectors [N, 3] applied to vectors [N, 3] (→ [N, 3])."""
+    return (axis_angle_to_rotation_matrix(axis_angle) @ vectors[..., None])[..., 0]
+
+
+def line_distance_std(K0, K1, R, t, points0, points1, pose_sigma, step=1e-4):
+    """First-order standard deviation [N, L, S] (pixels) of the distance of points1 [S, 2] to the epipolar lines of
+    points0 [L, 2] under isotropic pose noise: rotation errors of RMS angle pose_sigma[0] (radians) about any
+    axis (variance σ²/3 per axis), translation directions turned by RMS pose_sigma[1] about the two axes
+    perpendicular to t (σ²/2 each). The derivatives are central differences of ``step`` radians (float64)."""
+    K0, K1, R, t = (x.double() for x in (K0, K1, R, t))
+    points0, points1 = points0.double(), points1.double()
+    eye = torch.eye(3, dtype=torch.float64, device=R.device)
+    unit_t = t / t.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    helper = torch.where((unit_t[:, :1].abs() < 0.9), eye[0], eye[1])
+    a = torch.linalg.cross(unit_t, helper)
+    a = a / a.norm(dim=-1, keepdim=True)
+    b = torch.linalg.cross(unit_t, a)
+    perturbations = [(axis.expand_as(t), None, pose_sigma[0] ** 2 / 3) for axis in eye]
+    perturbations += [(None, axis, pose_sigma[1] ** 2 / 2) for axis in (a, b)]
+    variance = 0.0
+    for rotation_axis, translation_axis, axis_variance in perturbations:
+        distances = []
+        for sign in (1, -1):
+            R_k, t_k = R, t
+            if rotation_axis is not None:
+                R_k = axis_angle_to_rotation_matrix(sign * step * rotation_axis) @ R
+            else:
+                t_k = rotate_about(sign * step * translation_axis, t)
+            distances.append(signed_line_distance(fundamental_from_pose(K0, K1, R_k, t_k), points0, points1)[0])
+        variance = variance + axis_variance * ((distances[0] - distances[1]) / (2 * step)) ** 2
+    return variance.sqrt()
+
+
+def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, theta=defaults["theta"], mask1=None, pose=None,
+                       conf=None):
     """Which image1 cells each image0 cell's epipolar line passes through.
 
     F: [N, 3, 3]; hw*_c: coarse grid sizes; cell_size*: (w_x, w_y) pixels per cell; mask1: [N, S]
     valid (non-padded) image1 cells. A cell is on the line when its grid point lies within
-    theta·w/2 of it (w = the larger cell side). Returns [N, L, S] bool.
+    theta·w/2 of it (w = the larger cell side). With ``pose`` = (K0, K1, R, t) ([N, 3, 3], [N, 3, 3],
+    [N, 3, 3], [N, 3]: the pose F was made from, in input pixels), the loss ``conf``'s ``segment`` measures
+    the distance to the segment instead, and ``band: propagated`` widens the tolerance (module docstring).
+    Returns [N, L, S] bool.
     """
+    conf = {**defaults, **(conf or {})}
     points0 = grid_points(hw0_c, cell_size0, F.device, F.dtype)
     points1 = grid_points(hw1_c, cell_size1, F.device, F.dtype)
-    lines = compute_correspond_epilines(points0.expand(len(F), -1, -1), F)  # [N, L, 3], unit normals
-    homogeneous1 = torch.cat([points1, torch.ones_like(points1[:, :1])], -1)
-    distance = (lines @ homogeneous1.T).abs()  # [N, L, S]
-    on_line = distance <= theta * max(cell_size1) / 2
+    signed, lines = signed_line_distance(F, points0, points1)
+    distance = signed.abs()
+    tolerance = theta * max(cell_size1) / 2
+    if (conf["segment"] or conf["band"] == "propagated") and pose is None:
+        raise ValueError("loss.segment and loss.band 'propagated' need the supervising pose (pose supervision).")
+    if conf["segment"]:
+        tau_min, tau_max = segment_extent(lines.double(), points0.double(), *(x.double() for x in pose),
+                                          conf["depth_range"])
+        tau1 = torch.stack([-lines[..., 1], lines[..., 0]], -1).double() @ points1.double().T  # [N, L, S]
+        excess = (tau_min[..., None] - tau1).clamp(min=0) + (tau1 - tau_max[..., None]).clamp(min=0)
+        distance = torch.hypot(distance.double(), excess).to(F.dtype)
+    if conf["band"] == "propagated":
+        sigma = [math.radians(x) for x in conf["pose_sigma_deg"]]
+        tolerance = tolerance + conf["band_k"] * line_distance_std(*pose, points0, points1, sigma).to(F.dtype)
+    on_line = distance <= tolerance
     if mask1 is not None:
         on_line = on_line & mask1[:, None, :].bool()
     return on_line

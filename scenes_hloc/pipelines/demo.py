@@ -15,7 +15,8 @@
 
 Optional rows: ``scenes_pose_eval_size`` (pose fine-tuning at the size the rows are matched at) with its own
 control ``bn_adapt_eval_size`` (BatchNorm-only at that size), and
-``scenes_pose_<ablation>`` (the paper's ablations, ``ABLATIONS``). Settings are chosen with
+``scenes_pose_<ablation>`` (``ABLATIONS``: the paper's ablations, and the segment constraint and the
+propagated band beyond it). Settings are chosen with
 ``split: val`` (the validation trajectory), never on the test pairs. The peer baselines are left out to keep
 the time; ``benchmarks/bench_matchers.py`` scores them on the same test pairs.
 """
@@ -70,7 +71,7 @@ conf = {
     "report": True,  # match pictures and the SfM of the test images (benchmarks that only need the table skip it)
 }
 
-ABLATIONS = {  # the paper's ablations of pose-supervised SCENES: row scenes_pose_<name>
+ABLATIONS = {  # variants of pose-supervised SCENES, row scenes_pose_<name>: the paper's ablations (its Table 3) ...
     "no-argmax": {"loss": {"argmax": False}},
     "lambda0": {"loss": {"lambda": 0.0}},
     "lambda1": {"loss": {"lambda": 1.0}},
@@ -78,6 +79,12 @@ ABLATIONS = {  # the paper's ablations of pose-supervised SCENES: row scenes_pos
     "theta3sqrt2": {"loss": {"theta": 3 * math.sqrt(2)}},
     "noise1deg": {"data": {"pose_noise_deg": 1.0}},
     "noise2deg": {"data": {"pose_noise_deg": 2.0}},
+    # ... and its conclusion's future work: the positive-depth segment, the band as wide as the noise is large
+    "segment": {"loss": {"segment": True}},
+    "noise2deg-segment": {"data": {"pose_noise_deg": 2.0}, "loss": {"segment": True}},
+    "noise2deg-band": {"data": {"pose_noise_deg": 2.0}, "loss": {"band": "propagated", "pose_sigma_deg": [2.0, 2.0]}},
+    "noise2deg-segment-band": {"data": {"pose_noise_deg": 2.0},
+                               "loss": {"segment": True, "band": "propagated", "pose_sigma_deg": [2.0, 2.0]}},
 }
 EVAL_SIZE_ROWS = ("bn_adapt_eval_size", "scenes_pose_eval_size")
 OPTIONAL_ROWS = (*EVAL_SIZE_ROWS, *(f"scenes_pose_{name}" for name in ABLATIONS))
@@ -88,6 +95,12 @@ def render(name, output, settings, **overrides):
     deep_update(domain, {"seed": settings["seed"], "image_size": settings["image_size"], "focal": settings["focal"],
                          "num_images": settings["num_images"], "overlap_grid_step": 4, **overrides})
     return synthetic.main(domain, output) if not (output / "sparse").exists() else output
+
+
+def render_new_domain(output, settings):
+    """The new domain's collection OUTPUT/data/drone (train, test and validation trajectories), rendered once."""
+    return render("synth_drone", Path(output) / "data" / "drone", settings, test_fraction=settings["test_fraction"],
+                  val_fraction=settings["val_fraction"])
 
 
 def finetune_config(settings, output, datasets, loss=None, optim=None, image_size=None):
@@ -209,8 +222,7 @@ def main(output=None, rows=ROWS, overrides=None):
                                 "re-create it with `scenes-hloc finetune --config configs/pretrain_scenes_base.yaml`.")
 
     # 1. data: the new domain with its three trajectories, and source-domain pairs for the control
-    drone = render("synth_drone", output / "data" / "drone", settings,
-                   test_fraction=settings["test_fraction"], val_fraction=settings["val_fraction"])
+    drone = render_new_domain(output, settings)
     eval_pairs = output / f"pairs-{settings['split']}.txt"
     write_pairs(eval_pairs, parse_pairs(drone / f"pairs-{settings['split']}.txt")[:settings["test_pairs"]])
 
@@ -333,17 +345,25 @@ def seeds_table(summary):
     return "\n".join(lines)
 
 
+def settings_label(overrides):
+    return "_".join(f"{k}-{v}" for k, v in sorted(overrides.items())) or "defaults"
+
+
+def seed_folder(output, overrides, seed):
+    """OUTPUT/<settings>_seed-<S>: the folder of one seed's run of ``run_seeds``."""
+    return Path(output) / f"{settings_label(overrides)}_seed-{seed}"
+
+
 def run_seeds(output, seeds, rows, overrides):
     """``main`` for seeds conf["seed"] + 0 ... seeds - 1, each into OUTPUT/<settings>_seed-<S> (so an interrupted
     sweep resumes, and another setting gets other folders), without pictures and SfM; writes and returns
     (runs, ``over_seeds`` summary)."""
-    label = "_".join(f"{k}-{v}" for k, v in sorted(overrides.items())) or "defaults"
     runs = []
     for index in range(seeds):
         seed = conf["seed"] + index
-        runs.append(main(Path(output) / f"{label}_seed-{seed}", rows=rows,
+        runs.append(main(seed_folder(output, overrides, seed), rows=rows,
                          overrides={**overrides, "seed": seed, "report": False}))
     summary = over_seeds(runs)
-    with atomic_write(Path(output) / f"{label}.json") as tmp:
+    with atomic_write(Path(output) / f"{settings_label(overrides)}.json") as tmp:
         tmp.write_text(json.dumps({"overrides": overrides, **summary}, indent=1))
     return runs, summary

@@ -114,7 +114,8 @@ def check_values(conf, source):
                "optim.decay": (optim["decay"], ("constant", "cosine")),
                "optim.batchnorm": (optim["batchnorm"], ("train", "frozen")),
                "loss.coarse_loss": (loss["coarse_loss"], ("bce", "focal")),
-               "loss.fine_loss": (loss["fine_loss"], ("linear", "huber", "cauchy"))}
+               "loss.fine_loss": (loss["fine_loss"], ("linear", "huber", "cauchy")),
+               "loss.band": (loss["band"], ("fixed", "propagated"))}
     for key, (value, allowed) in choices.items():
         if value not in allowed:
             raise config_io.ConfigError(f"{source}: '{key}' must be one of {allowed}, got {value!r}.")
@@ -137,6 +138,7 @@ def check_values(conf, source):
     number(loss["lambda"], "loss.lambda", minimum=0, maximum=1)
     number(loss["theta"], "loss.theta", above=0)
     number(loss["fine_scale"], "loss.fine_scale", above=0)
+    check_segment_and_band(loss, data["train"], source)
     if data["image_size"] is not None:
         if not isinstance(data["image_size"], list) or len(data["image_size"]) != 2:
             raise config_io.ConfigError(f"{source}: 'data.image_size' must be [width, height], got "
@@ -155,6 +157,31 @@ def check_values(conf, source):
         if spec["max_pairs"] is not None:
             number(spec["max_pairs"], f"data.train[{index}].max_pairs", integer=True, minimum=1)
     check_evaluation(data["eval"], schedule["keep_best"], source)
+
+
+def check_segment_and_band(loss, datasets, source):
+    """The segment and the propagated band need the supervising pose: bootstrapped F alone has none."""
+    config_io.check_number(loss["band_k"], "loss.band_k", source, minimum=0)
+    sigma = loss["pose_sigma_deg"]
+    if not isinstance(sigma, list) or len(sigma) != 2:
+        raise config_io.ConfigError(f"{source}: 'loss.pose_sigma_deg' must be [rotation, translation] degrees, "
+                                    f"got {sigma!r}.")
+    for index, value in enumerate(sigma):
+        config_io.check_number(value, f"loss.pose_sigma_deg[{index}]", source, minimum=0)
+    depth_range = loss["depth_range"]
+    if depth_range is not None:
+        if (not isinstance(depth_range, list) or len(depth_range) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in depth_range)
+                or not 0 <= depth_range[0] < depth_range[1]):
+            raise config_io.ConfigError(f"{source}: 'loss.depth_range' must be [near, far] with 0 <= near < far "
+                                        f"(far may be .inf), got {depth_range!r}.")
+    if not (loss["segment"] or loss["band"] == "propagated"):
+        return
+    for index, spec in enumerate(datasets):
+        if spec["supervision"] == "bootstrap":
+            raise config_io.ConfigError(
+                f"{source}: 'loss.segment' and 'loss.band: propagated' need the supervising pose, and "
+                f"data.train[{index}] is bootstrap-supervised (F only); use them with pose supervision.")
 
 
 def check_evaluation(spec, keep_best, source):
@@ -333,7 +360,8 @@ def training_loss(network, batch, loss_conf, autocast):
         cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
         Fm = batch["F"].to(data["conf_matrix"].dtype)
         mask1 = data["mask1"].flatten(1) if "mask1" in data else None
-        on_line = epipolar.epipolar_cell_mask(Fm, hw_c, hw_c, cell, cell, loss_conf["theta"], mask1)
+        pose = tuple(batch[k].to(Fm.dtype) for k in ("K0", "K1", "R_supervision", "t_supervision"))
+        on_line = epipolar.epipolar_cell_mask(Fm, hw_c, hw_c, cell, cell, loss_conf["theta"], mask1, pose, loss_conf)
         if "mask0" in data:
             on_line &= data["mask0"].flatten(1)[:, :, None]
         target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
@@ -553,7 +581,7 @@ def _train(conf, output, resume, rank, world_size, device):
         tic = time.perf_counter()
         for batch in progress:
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-            for key in ("F", "K0", "K1", "T_0to1"):
+            for key in ("F", "K0", "K1", "T_0to1", "R_supervision", "t_supervision"):
                 batch[key] = batch[key].float()
             if statistics_only:
                 record = batchnorm_step(network, batch, autocast, world_size)

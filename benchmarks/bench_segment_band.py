@@ -1,0 +1,101 @@
+"""Beyond the paper, in miniature: the epipolar segment and the propagated band against the plain loss.
+
+    python benchmarks/bench_segment_band.py --seeds 3 [--split test|val] [--output outputs/bench_demo]
+        [--diagnostic-pairs 40]
+
+Rows (pose-supervised SCENES on the demo's new domain, as ``bench_ablations.py`` runs them, and sharing its
+folders): clean poses plain and with the segment; poses perturbed by 2° plain, with the segment, with the band
+(σ = the 2° of the noise) and with both. Printed: the rows over seeds, and for the noisy rows the share of what
+the noise costs (clean − noisy AUC@10) that each option wins back.
+
+Before training, the diagnostic: the base model's pseudo ground truth on the first train pairs of seed 11's
+rendering, against the depth-warped true cells: candidate cells per source cell, and the share of targets
+(the on-line argmax) more than one cell from the true match, for each option, clean and at 2°.
+"""
+import argparse
+from pathlib import Path
+
+import torch
+
+from scenes_hloc.data.pairs_dataset import PairDataset
+from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.losses import correspondence, epipolar
+from scenes_hloc.models import PACKAGED_WEIGHTS
+from scenes_hloc.pipelines import demo
+from scenes_hloc.training import trainer
+
+ROWS = ("scenes_pose", "scenes_pose_segment", "scenes_pose_noise2deg", "scenes_pose_noise2deg-segment",
+        "scenes_pose_noise2deg-band", "scenes_pose_noise2deg-segment-band")
+OPTIONS = {"plain": {}, "segment": {"segment": True},
+           "band": {"band": "propagated", "pose_sigma_deg": [2.0, 2.0]},
+           "both": {"segment": True, "band": "propagated", "pose_sigma_deg": [2.0, 2.0]}}
+
+
+@torch.no_grad()
+def pseudo_ground_truth_errors(collection, num_pairs, noise_deg, loss_confs):
+    """{option: (candidate cells per supervised source cell, share of argmax targets > 1 cell from the truth)}
+    of the base model on the collection's first ``num_pairs`` train pairs at the demo's 320×240."""
+    conf = trainer.load_config({"model": {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt")},
+                                "data": {"image_size": list(demo.conf["image_size"]),
+                                         "train": [{"collection": str(collection)}]}})
+    network = trainer.build_network(conf)[0].eval()
+    dataset = PairDataset(collection / "images", parse_pairs(collection / "pairs-train.txt")[:num_pairs], "depth",
+                          model=collection / "sparse", depth_root=collection, image_size=demo.conf["image_size"],
+                          pose_noise_deg=noise_deg, seed=demo.conf["seed"])
+    totals = {name: [0, 0, 0] for name in loss_confs}  # candidates, wrong targets, supervised source cells
+    for index in range(len(dataset)):
+        batch = torch.utils.data.default_collate([dataset[index]])
+        data, hw_c = trainer.network_inputs(batch, network.coarse_stride)
+        network(data)
+        truth = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1")}
+        truth.update(hw0_c=hw_c, hw1_c=hw_c)
+        correspondence.coarse_ground_truth(truth)
+        true_cell = truth["conf_matrix_gt"][0].float().argmax(-1)
+        has_truth = truth["conf_matrix_gt"][0].any(-1)
+        cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
+        pose = tuple(batch[k] for k in ("K0", "K1", "R_supervision", "t_supervision"))
+        for name, loss_conf in loss_confs.items():
+            on_line = epipolar.epipolar_cell_mask(batch["F"], hw_c, hw_c, cell, cell, pose=pose, conf=loss_conf)
+            target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"].double(), on_line)
+            rows = rows[0] & has_truth
+            chosen = target[0].float().argmax(-1)
+            off = torch.maximum((chosen % hw_c[1] - true_cell % hw_c[1]).abs(),
+                                (chosen // hw_c[1] - true_cell // hw_c[1]).abs())
+            totals[name][0] += on_line[0][rows].sum().item()
+            totals[name][1] += (off[rows] > 1).sum().item()
+            totals[name][2] += rows.sum().item()
+    return {name: (c / max(n, 1), 100 * w / max(n, 1)) for name, (c, w, n) in totals.items()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--split", choices=["test", "val"], default="test")
+    parser.add_argument("--output", type=Path, default=Path("outputs/bench_demo"))
+    parser.add_argument("--diagnostic-pairs", type=int, default=40)
+    args = parser.parse_args()
+    settings = {**demo.conf, "split": args.split}
+    drone = demo.render_new_domain(demo.seed_folder(args.output, {"split": args.split}, settings["seed"]), settings)
+    print(f"pseudo ground truth of the base model on {args.diagnostic_pairs} train pairs (seed {settings['seed']}), "
+          "against the depth-warped true cell\n\n| poses | option | candidate cells / source cell | "
+          "targets > 1 cell off (%) |\n|---|---|---|---|")
+    for noise in (0.0, 2.0):
+        options = OPTIONS if noise else {k: v for k, v in OPTIONS.items() if k in ("plain", "segment")}
+        for name, (candidates, wrong) in pseudo_ground_truth_errors(drone, args.diagnostic_pairs, noise,
+                                                                    options).items():
+            print(f"| {'clean' if noise == 0 else f'{noise:g}° noise'} | {name} | {candidates:.1f} | {wrong:.1f} |")
+
+    _, summary = demo.run_seeds(args.output, args.seeds, ("base", "bn_adapt", *ROWS), {"split": args.split})
+    print(f"\nsegment and band on the {args.split} split, {demo.conf['test_pairs']} pairs per seed")
+    print(demo.seeds_table(summary))
+    means = {row: summary["rows"][row]["auc@10"][0] for row in ROWS}
+    cost = means["scenes_pose"] - means["scenes_pose_noise2deg"]
+    print(f"\nwhat 2° of pose noise costs: {cost:+.1f} AUC@10 (mean over seeds)")
+    for row in ROWS[3:]:
+        won = means[row] - means["scenes_pose_noise2deg"]
+        share = f"{100 * won / cost:.0f} % of it" if cost > 0 else "no cost to win back"
+        print(f"| {row} | {won:+.1f} | {share} |")
+
+
+if __name__ == "__main__":
+    main()
