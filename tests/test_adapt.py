@@ -1,6 +1,9 @@
 """``adapt``: one command from a folder of images to an adapted matcher, its guard, control and report."""
 import json
+import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -8,6 +11,7 @@ import torch
 from scenes_hloc.cli import main as cli_main
 from scenes_hloc.config import ConfigError
 from scenes_hloc.io.pairs import parse_pairs, write_pairs
+from scenes_hloc.io.supervision import read_supervision
 from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.pipelines import adapt
@@ -109,3 +113,30 @@ def test_bn_only_from_the_command_line(indoor_320, tmp_path, fast_base, capsys):
     assert (saved["selected"] == "bn_only") == (saved["rows"]["bn_only"]["agreement"]["inliers"]
                                                 > saved["rows"]["base"]["agreement"]["inliers"])
     assert "| bn_only |" in (output / "report.md").read_text() and not (output / "runs" / "adapted").exists()
+
+
+def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320, tmp_path):
+    """Two CPU ranks: the teacher's F of every pair, each pair once (rank shards merged), DDP fine-tuning whose
+    ranks hold the same weights at each checkpoint, and rank 0's outputs; then the same command in one
+    process finds it all done."""
+    images, output = _images(indoor_320, tmp_path), tmp_path / "ddp"
+    launcher = tmp_path / "launch.py"  # the fast_base fixture's change, in every rank's process
+    launcher.write_text(
+        "import json, sys\nfrom scenes_hloc import models\nfrom scenes_hloc.pipelines import adapt\n"
+        "models.confs['scenes_base']['model']['min_long_side'] = 320\n"
+        "adapt.main(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3])\n")
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29573",
+               str(launcher), json.dumps(SMALL), str(images), str(output)]
+    subprocess.run(command, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=600)
+    saved = json.loads((output / "adapted.json").read_text())
+    assert saved["selected"] in ("adapted", "base") and (output / "model.pt").exists()
+    train_pairs = parse_pairs(output / "pairs-train.txt")
+    supervised = read_supervision(output / "supervision-train.h5")
+    assert len(supervised) == len({frozenset(p) for p in train_pairs}) > 4 and not list(output.glob("*.rank*"))
+    checkpoints = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
+    checkpoints = [r for r in checkpoints if r["kind"] == "checkpoint"]
+    assert checkpoints and all(r["world_size"] == 2 and r["ranks_in_sync"] for r in checkpoints)
+    written = (output / "model.pt").stat().st_mtime_ns
+    subprocess.run([sys.executable, str(launcher), json.dumps(SMALL), str(images), str(output)], check=True,
+                   timeout=600)
+    assert (output / "model.pt").stat().st_mtime_ns >= written

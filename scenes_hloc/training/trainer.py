@@ -532,8 +532,9 @@ def _train(conf, output, resume, rank, world_size, device):
         network.load_state_dict(state)
         optimizer.load_state_dict(header["optimizer"])
         scheduler.load_state_dict(header["scheduler"])
-        restore_generator_states(header["rng"], rank, world_size, device, last)
         start = header["meta"]["step"]
+        if start < conf["optim"]["steps"]:  # a finished run draws nothing more: any world size may read it back
+            restore_generator_states(header["rng"], rank, world_size, device, last)
         logger.info("Resumed from %s at step %d", last, start)
     elif resume:
         logger.info("No checkpoint in %s: starting from scratch", output)
