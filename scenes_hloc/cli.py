@@ -108,6 +108,14 @@ def _prepare_stereo_rig(args):
     print(f"Wrote the posed stereo collection to {output}")
 
 
+def _prepare_photo_planes(args):
+    from .data import photo_planes
+    overrides = {k: v for k, v in (("views_per_photo", args.views), ("seed", args.seed),
+                                   ("image_size", args.image_size), ("focal", args.focal)) if v is not None}
+    output = photo_planes.main(overrides, args.source, args.output)
+    print(f"Wrote the photo-plane collection to {output}")
+
+
 def _optional_int(value):
     return None if value.lower() == "none" else int(value)
 
@@ -332,6 +340,20 @@ def build_parser():
     prep.add_argument("--output", type=Path, required=True)
     prep.add_argument("--collection", choices=sorted(stereo_rig.confs), default="opencv_stereo")
     prep.set_defaults(run=_prepare_stereo_rig)
+
+    planes = commands.add_parser(
+        "prepare-photo-planes", help="photographs -> posed collection with exact depth (each a plane seen by random cameras)",
+        description="Render every photograph of a folder as a textured plane from random viewpoints, with depth maps, "
+                    "a COLMAP model and pairs (README: pre-training on photographs).")
+    planes.add_argument("--source", required=True,
+                        help="folder of photographs, or 'skimage' for the photographs scikit-image ships")
+    planes.add_argument("--output", type=Path, required=True)
+    planes.add_argument("--views", type=number_argument(integer=True, minimum=2), help="views per photograph (default 6)")
+    planes.add_argument("--image-size", type=number_argument(integer=True, minimum=16), nargs=2, metavar=("W", "H"),
+                        help="view size (default 320 240)")
+    planes.add_argument("--focal", type=number_argument(above=0), help="focal length in px (default 250)")
+    planes.add_argument("--seed", type=int, help="seed of the viewpoints and sensor effects (default 0)")
+    planes.set_defaults(run=_prepare_photo_planes)
     return parser
 
 

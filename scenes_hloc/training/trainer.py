@@ -205,8 +205,9 @@ def check_evaluation(spec, keep_best, source):
 
 
 def render_missing_collections(conf):
-    """Render every synthetic collection the config names but the disk lacks (main rank only)."""
-    from ..data import synthetic
+    """Render every collection the config names but the disk lacks (main rank only): a synthetic room (``config``:
+    its YAML) or photo planes (``config: photo_planes``, ``overrides``: its settings and ``source``)."""
+    from ..data import photo_planes, synthetic
     specs = conf["data"]["train"] + ([conf["data"]["eval"]] if conf["data"]["eval"] else [])
     for spec in specs:
         root = Path(spec["collection"])
@@ -214,6 +215,10 @@ def render_missing_collections(conf):
             continue
         render = config_io.merge({"config": None, "overrides": {}}, spec["render"], "data render spec",
                                  open_keys=("overrides",))
+        if render["config"] == "photo_planes":
+            settings = dict(render["overrides"])
+            photo_planes.main(settings, settings.pop("source", "skimage"), root)
+            continue
         base = config_io.resolve_bases(render["config"])
         synthetic.main(config_io.deep_update(base, render["overrides"]), root)
 
