@@ -9,8 +9,9 @@ folders): clean poses plain and with the segment; poses perturbed by 2° plain, 
 the noise costs (clean − noisy AUC@10) that each option wins back.
 
 Before training, the diagnostic: the base model's pseudo ground truth on the first train pairs of seed 11's
-rendering, against the depth-warped true cells: candidate cells per source cell, and the share of targets
-(the on-line argmax) more than one cell from the true match, for each option, clean and at 2°.
+rendering, against the depth-warped true cells: candidate cells per source cell, how often the true cell is among
+them, and the share of targets (the on-line argmax) more than one cell from the true match or missing, for each
+option (the band's σ 2° in both cases), clean and at 2°.
 """
 import argparse
 from pathlib import Path
@@ -33,8 +34,9 @@ OPTIONS = {"plain": {}, "segment": {"segment": True},
 
 @torch.no_grad()
 def pseudo_ground_truth_errors(collection, num_pairs, noise_deg, loss_confs):
-    """{option: (candidate cells per supervised source cell, share of argmax targets > 1 cell from the truth)}
-    of the base model on the collection's first ``num_pairs`` train pairs at the demo's 320×240."""
+    """{option: (candidate cells per supervised source cell, share of source cells whose true cell is a candidate,
+    share of argmax targets > 1 cell from the truth)} of the base model on the collection's first ``num_pairs`` train
+    pairs at the demo's 320×240 (source cells with a depth-warped true cell)."""
     conf = trainer.load_config({"model": {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt")},
                                 "data": {"image_size": list(demo.conf["image_size"]),
                                          "train": [{"collection": str(collection)}]}})
@@ -42,7 +44,7 @@ def pseudo_ground_truth_errors(collection, num_pairs, noise_deg, loss_confs):
     dataset = PairDataset(collection / "images", parse_pairs(collection / "pairs-train.txt")[:num_pairs], "depth",
                           model=collection / "sparse", depth_root=collection, image_size=demo.conf["image_size"],
                           pose_noise_deg=noise_deg, seed=demo.conf["seed"])
-    totals = {name: [0, 0, 0] for name in loss_confs}  # candidates, wrong targets, supervised source cells
+    totals = {name: [0, 0, 0, 0] for name in loss_confs}  # candidates, truth covered, wrong targets, source cells
     for index in range(len(dataset)):
         batch = torch.utils.data.default_collate([dataset[index]])
         data, hw_c = trainer.network_inputs(batch, network.coarse_stride)
@@ -61,10 +63,12 @@ def pseudo_ground_truth_errors(collection, num_pairs, noise_deg, loss_confs):
             chosen = target[0].float().argmax(-1)
             off = torch.maximum((chosen % hw_c[1] - true_cell % hw_c[1]).abs(),
                                 (chosen // hw_c[1] - true_cell // hw_c[1]).abs())
-            totals[name][0] += on_line[0][rows].sum().item()
-            totals[name][1] += (off[rows] > 1).sum().item()
-            totals[name][2] += rows.sum().item()
-    return {name: (c / max(n, 1), 100 * w / max(n, 1)) for name, (c, w, n) in totals.items()}
+            covered = on_line[0].gather(1, true_cell[:, None])[:, 0]
+            totals[name][0] += on_line[0][has_truth].sum().item()
+            totals[name][1] += covered[has_truth].sum().item()
+            totals[name][2] += (off[rows] > 1).sum().item() + (has_truth & ~rows).sum().item()
+            totals[name][3] += has_truth.sum().item()
+    return {name: (c / max(n, 1), 100 * k / max(n, 1), 100 * w / max(n, 1)) for name, (c, k, w, n) in totals.items()}
 
 
 def main():
@@ -77,13 +81,13 @@ def main():
     settings = {**demo.conf, "split": args.split}
     drone = demo.render_new_domain(demo.seed_folder(args.output, {"split": args.split}, settings["seed"]), settings)
     print(f"pseudo ground truth of the base model on {args.diagnostic_pairs} train pairs (seed {settings['seed']}), "
-          "against the depth-warped true cell\n\n| poses | option | candidate cells / source cell | "
-          "targets > 1 cell off (%) |\n|---|---|---|---|")
+          "against the depth-warped true cell\n\n| poses | option | candidate cells / source cell | true cell a "
+          "candidate (%) | target > 1 cell off or none (%) |\n|---|---|---|---|---|")
     for noise in (0.0, 2.0):
-        options = OPTIONS if noise else {k: v for k, v in OPTIONS.items() if k in ("plain", "segment")}
-        for name, (candidates, wrong) in pseudo_ground_truth_errors(drone, args.diagnostic_pairs, noise,
-                                                                    options).items():
-            print(f"| {'clean' if noise == 0 else f'{noise:g}° noise'} | {name} | {candidates:.1f} | {wrong:.1f} |")
+        for name, (candidates, covered, wrong) in pseudo_ground_truth_errors(drone, args.diagnostic_pairs, noise,
+                                                                             OPTIONS).items():
+            print(f"| {'clean' if noise == 0 else f'{noise:g}° noise'} | {name} | {candidates:.1f} | {covered:.1f} | "
+                  f"{wrong:.1f} |")
 
     _, summary = demo.run_seeds(args.output, args.seeds, ("base", "bn_adapt", *ROWS), {"split": args.split})
     print(f"\nsegment and band on the {args.split} split, {demo.conf['test_pairs']} pairs per seed")
