@@ -94,3 +94,15 @@ def test_the_trainer_renders_a_missing_photo_plane_collection(tmp_path):
     trainer.render_missing_collections(conf)
     assert json.loads((root / "collection.json").read_text())["conf"]["views_per_photo"] == 2
     assert len(list((root / "images").iterdir())) == 2 * len(photo_planes.SKIMAGE_PHOTOS)
+
+
+def test_a_finished_collection_is_reused_and_other_settings_are_refused(planes):
+    from scenes_hloc.config import ConfigError
+
+    written = (planes / "sparse" / "images.bin").stat().st_mtime_ns
+    assert photo_planes.main({"views_per_photo": 3}, "skimage", planes) == planes
+    assert (planes / "sparse" / "images.bin").stat().st_mtime_ns == written
+    with pytest.raises(ConfigError, match=r"collection\.json was made with another configuration \(conf\.views_per_photo: 3 -> 4\)"):
+        photo_planes.main({"views_per_photo": 4}, "skimage", planes)
+    with pytest.raises(ConfigError, match="views_per_fotograph"):
+        photo_planes.main({"views_per_fotograph": 4}, "skimage", planes)

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .. import config as config_io
 from .. import logger
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
@@ -153,14 +154,25 @@ def render_view(photo, K, R, t, size):
 def main(conf, source, output, licences=None):
     """Render the photographs of ``source`` (a folder, or 'skimage') as posed plane collections into ``output``.
 
-    ``licences``: {file name: licence} of the photographs, written to collection.json. Returns ``output``.
+    ``licences``: {file name: licence} of the photographs, written to collection.json (written last: a folder
+    with it is complete, and is returned as it is when asked for again with the same settings; other settings
+    are refused, naming them). Returns ``output``.
     """
-    conf = {**confs["default"], **(conf or {})}
+    conf = config_io.merge(confs["default"], conf or {}, "photo_planes conf")
     output = Path(output)
-    if str(source) == "skimage":
+    record_path = output / "collection.json"
+    if record_path.exists():
+        previous = json.loads(record_path.read_text())
+        config_io.check_unchanged({"conf": previous["conf"], "source": previous["source"]},
+                                  {"conf": conf, "source": str(source)}, record_path)
+        return output
+    source_name = str(source)
+    if source_name == "skimage":
         source = output / "photos"
         licences = export_skimage_photos(source)
     source = Path(source)
+    if not source.is_dir():
+        raise FileNotFoundError(f"Photographs folder {source} does not exist.")
     photos = sorted(p for p in source.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff"))
     if len(photos) <= conf["val_photos"]:
         raise ValueError(f"{source} holds {len(photos)} photographs; the collection needs more than the "
@@ -169,8 +181,13 @@ def main(conf, source, output, licences=None):
     K = np.array([[conf["focal"], 0, (width - 1) / 2], [0, conf["focal"], (height - 1) / 2], [0, 0, 1]])
     rng = np.random.default_rng(conf["seed"])
     names, rotations, translations, groups = [], [], [], []
-    for folder in ("images", "depth"):
+    for folder, suffix in (("images", ".png"), ("depth", ".npy")):
         (output / folder).mkdir(parents=True, exist_ok=True)
+        # files of an interrupted run with other photographs or more views would look like part of this one
+        current = {f"{p.stem}_{i:02d}{suffix}" for p in photos for i in range(conf["views_per_photo"])}
+        for stale in (output / folder).glob("*" + suffix):
+            if stale.name not in current:
+                stale.unlink()
     for photo_path in tqdm(photos, desc="photo planes", unit="photo"):
         photo = cv2.imread(str(photo_path), cv2.IMREAD_COLOR)
         if photo is None:
@@ -196,7 +213,7 @@ def main(conf, source, output, licences=None):
         write_pairs(output / f"pairs-{name}.txt", [pair for pairs in members for pair in pairs])
     write_posed_model(output / "sparse", names, [K] * len(names), rotations, translations, [(width, height)] * len(names))
     record = {"conf": conf, "photographs": {p.name: (licences or {}).get(p.name, "unknown") for p in photos},
-              "source": str(source), "val_photographs": [p.name for p in photos[split:]]}
+              "source": source_name, "val_photographs": [p.name for p in photos[split:]]}
     with atomic_write(output / "collection.json") as tmp:
         tmp.write_text(json.dumps(record, indent=1))
     logger.info("Photo planes: %d photographs, %d views, %d train / %d val pairs in %s", len(photos), len(names),
