@@ -65,7 +65,7 @@ def perturb_pose(R, t, degrees, rng):
 
 class PairDataset(torch.utils.data.Dataset):
     def __init__(self, image_dir, pairs, supervision="pose", model=None, bootstrap=None, depth_root=None,
-                 image_size=None, resize_max=None, pose_noise_deg=0.0, seed=0):
+                 image_size=None, resize_max=None, pose_noise_deg=0.0, seed=0, grayscale=True):
         if supervision not in SUPERVISIONS:
             raise ValueError(f"Unknown supervision '{supervision}'; expected one of {SUPERVISIONS}.")
         if (image_size is None) == (resize_max is None):
@@ -75,6 +75,7 @@ class PairDataset(torch.utils.data.Dataset):
         self.supervision = supervision
         self.image_size, self.resize_max = image_size, resize_max
         self.pose_noise_deg, self.seed = pose_noise_deg, seed
+        self.grayscale = grayscale  # False: RGB images [3, H, W] (the sparse matchers' detectors)
         self.depth_root = Path(depth_root) if depth_root is not None else None
         self.images = None
         if supervision in ("pose", "depth"):
@@ -112,14 +113,15 @@ class PairDataset(torch.utils.data.Dataset):
         return max(int(round(width * factor)), 1), max(int(round(height * factor)), 1)
 
     def _load(self, name):
-        image = read_image(self.image_dir / name, grayscale=True)
-        height, width = image.shape
+        """(image [C, H, W] float in [0, 1] on its canvas, valid mask [H, W], scale (x, y), resized (w, h))."""
+        image = read_image(self.image_dir / name, grayscale=self.grayscale)
+        height, width = image.shape[:2]
         new_w, new_h = self._input_size(width, height)
         interpolation = cv2.INTER_AREA if new_w < width else cv2.INTER_LINEAR
-        resized = cv2.resize(image, (new_w, new_h), interpolation=interpolation)
+        resized = cv2.resize(image, (new_w, new_h), interpolation=interpolation).reshape(new_h, new_w, -1)
         canvas_w, canvas_h = (new_w, new_h) if self.image_size is not None else (self.resize_max,) * 2
-        canvas = np.zeros((canvas_h, canvas_w), np.float32)
-        canvas[:new_h, :new_w] = resized / 255.0
+        canvas = np.zeros((resized.shape[2], canvas_h, canvas_w), np.float32)
+        canvas[:, :new_h, :new_w] = resized.transpose(2, 0, 1) / 255.0
         mask = np.zeros((canvas_h, canvas_w), bool)
         mask[:new_h, :new_w] = True
         return canvas, mask, np.array([width / new_w, height / new_h]), (new_w, new_h)
@@ -134,13 +136,13 @@ class PairDataset(torch.utils.data.Dataset):
         name0, name1 = self.pairs[index]
         image0, mask0, scale0, size0 = self._load(name0)
         image1, mask1, scale1, size1 = self._load(name1)
-        item = {"image0": torch.from_numpy(image0)[None], "image1": torch.from_numpy(image1)[None],
+        item = {"image0": torch.from_numpy(image0), "image1": torch.from_numpy(image1),
                 "mask0": torch.from_numpy(mask0), "mask1": torch.from_numpy(mask1),
                 "scale0": torch.from_numpy(scale0), "scale1": torch.from_numpy(scale1), "names": (name0, name1)}
         K0 = K1 = np.eye(3)
         T = np.eye(4)
         R_supervision, t_supervision = np.eye(3), np.zeros(3)  # the pose F is made from (none when bootstrapped)
-        depth0, depth1 = np.zeros_like(image0), np.zeros_like(image1)
+        depth0, depth1 = np.zeros_like(image0[0]), np.zeros_like(image1[0])
         if self.supervision == "bootstrap":
             F = fundamental_to_input(self.fundamentals[(name0, name1)], scale0, scale1)
         else:
@@ -153,8 +155,8 @@ class PairDataset(torch.utils.data.Dataset):
                 R_supervision, t_supervision = perturb_pose(R_supervision, t_supervision, self.pose_noise_deg, rng)
             F = fundamental_from_pose(*(torch.from_numpy(x) for x in (K0, K1, R_supervision, t_supervision))).numpy()
             if self.supervision == "depth":
-                depth0 = self._depth(name0, size0, image0.shape)
-                depth1 = self._depth(name1, size1, image1.shape)
+                depth0 = self._depth(name0, size0, image0.shape[1:])
+                depth1 = self._depth(name1, size1, image1.shape[1:])
         item.update({"K0": torch.from_numpy(K0), "K1": torch.from_numpy(K1), "T_0to1": torch.from_numpy(T),
                      "depth0": torch.from_numpy(depth0), "depth1": torch.from_numpy(depth1),
                      "F": torch.from_numpy(F / np.linalg.norm(F)),

@@ -22,6 +22,8 @@ ARCHITECTURES = {
     "aspanformer": "scenes_hloc.models.aspanformer",
     "loftr": "scenes_hloc.models.loftr",
 }
+# sparse matchers SCENES fine-tunes too (LightGlue on its frozen detector: losses.keypoint_epipolar)
+SPARSE_TRAINABLE = ("disk+lightglue", "aliked+lightglue")
 # model name -> module defining exactly one matcher class named ``Matcher``
 MODEL_MODULES = {
     **ARCHITECTURES,

@@ -49,16 +49,17 @@ def lightglue_from_checkpoint(features, state_dict, **conf):
     return matcher.eval()
 
 
-def lightglue_match(lightglue, features0, features1, size0, size1):
-    """(keypoints0 [M, 2], keypoints1 [M, 2], scores [M]) of LightGlue on two images' (keypoints, descriptors).
+def lightglue_inputs(features0, features1, size0, size1):
+    """LightGlue's input dict of two images' (keypoints [K, 2], descriptors [K, D]) and (width, height) sizes,
+    which it normalises the keypoints by."""
+    return {f"image{i}": {"keypoints": kpts[None], "descriptors": desc[None], "image_size": kpts.new_tensor([size])}
+            for i, ((kpts, desc), size) in enumerate([(features0, size0), (features1, size1)])}
 
-    ``size0`` / ``size1`` are the images' (width, height), which LightGlue normalises the keypoints by.
-    """
-    (kpts0, desc0), (kpts1, desc1) = features0, features1
-    data = {f"image{i}": {"keypoints": kpts[None], "descriptors": desc[None],
-                          "image_size": kpts.new_tensor([size])}
-            for i, (kpts, desc, size) in enumerate([(kpts0, desc0, size0), (kpts1, desc1, size1)])}
-    prediction = lightglue(data)
+
+def lightglue_match(lightglue, features0, features1, size0, size1):
+    """(keypoints0 [M, 2], keypoints1 [M, 2], scores [M]) of LightGlue on two images' (keypoints, descriptors)."""
+    (kpts0, _), (kpts1, _) = features0, features1
+    prediction = lightglue(lightglue_inputs(features0, features1, size0, size1))
     matches, scores = prediction["matches"][0], prediction["scores"][0]
     return kpts0[matches[:, 0]], kpts1[matches[:, 1]], scores.float()
 

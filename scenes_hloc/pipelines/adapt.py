@@ -44,8 +44,8 @@ from ..io.colmap import posed_images, read_model
 from ..io.pairs import parse_pairs, unique_unordered, write_pairs
 from ..io.supervision import read_supervision, write_supervision
 from ..matching import match_image_pair, read_image
-from ..models import get_conf, load_model
-from ..models.checkpoint import read_checkpoint
+from ..models import SPARSE_TRAINABLE, get_conf, load_model
+from ..models.checkpoint import read_checkpoint, save_checkpoint
 from ..training import bootstrap, distributed, trainer
 from ..viz import plot_matches
 
@@ -69,7 +69,6 @@ confs = {
         "bn_only": False,
     },
 }
-ROWS = ("base", "bn_only", "adapted")
 
 
 def list_collection(image_dir):
@@ -194,8 +193,12 @@ def training_size(long_side, image_dir, names):
 def sfm_summary(output, image_dir, pairs, names, matcher_conf, weights, device=None):
     """hloc-format matching of the held-out pairs, then a pycolmap reconstruction of the held-out images."""
     dense = copy.deepcopy(match_dense.confs["scenes_base"])
+    registry = get_conf(matcher_conf)
     dense["model"].update(conf=matcher_conf, weights=str(weights))
-    dense["preprocessing"]["resize_max"] = get_conf(matcher_conf)["preprocessing"]["resize_max"]
+    if is_sparse(matcher_conf):  # LightGlue has no coarse threshold, and its detector reads colour
+        dense["model"]["match_threshold"] = None
+    dense["preprocessing"].update(resize_max=registry["preprocessing"]["resize_max"],
+                                  grayscale=registry["preprocessing"]["grayscale"])
     features, matches = match_dense.main(dense, pairs, image_dir, export_dir=output, device=device)
     model = reconstruction.main(output, image_dir, pairs, features, matches, image_list=names,
                                 camera_mode=reconstruction.pycolmap.CameraMode.AUTO)
@@ -240,15 +243,37 @@ def report_table(rows):
     return "\n".join(lines)
 
 
+def is_sparse(conf_name):
+    """A sparse base (LightGlue on a frozen detector): fine-tuned with the keypoint loss, no BatchNorm control."""
+    return get_conf(conf_name)["model"]["name"] in SPARSE_TRAINABLE
+
+
+def base_checkpoint(conf, output):
+    """The base's weights as a file: its checkpoint, or for a sparse conf's bundled weights their export."""
+    if conf["base"]["weights"] is not None:
+        return Path(conf["base"]["weights"])
+    path = output / "base.pt"
+    if distributed.is_main() and not path.exists():
+        name = conf["base"]["conf"]
+        save_checkpoint(path, load_model(get_conf(name)["model"], "cpu"), name, "lightglue")
+    distributed.barrier()
+    return path
+
+
 def resolve(conf, teacher_conf, model):
     """The configuration with its defaults filled in: base weights, teacher, supervision."""
     conf = copy.deepcopy(conf)
+    sparse = is_sparse(conf["base"]["conf"])
+    if sparse and conf["bn_only"]:
+        raise config_io.ConfigError(f"--bn-only re-estimates BatchNorm statistics, and '{conf['base']['conf']}' has "
+                                    "none to adapt (LightGlue on a frozen detector).")
     if conf["base"]["weights"] is None:
         conf["base"]["weights"] = get_conf(conf["base"]["conf"])["model"].get("weights")
-    if conf["base"]["weights"] is None or not Path(conf["base"]["weights"]).is_file():
-        raise FileNotFoundError(f"Base weights {conf['base']['weights']} of '{conf['base']['conf']}' do not exist; "
-                                "pass the checkpoint (--weights).")
-    conf["base"]["weights"] = str(Path(conf["base"]["weights"]).resolve())
+    if conf["base"]["weights"] is not None or not sparse:  # a sparse conf without weights: its bundled ones
+        if conf["base"]["weights"] is None or not Path(conf["base"]["weights"]).is_file():
+            raise FileNotFoundError(f"Base weights {conf['base']['weights']} of '{conf['base']['conf']}' do not "
+                                    "exist; pass the checkpoint (--weights).")
+        conf["base"]["weights"] = str(Path(conf["base"]["weights"]).resolve())
     if teacher_conf is None or teacher_conf.get("conf") is None:
         conf["teacher"].update(conf["base"])
     conf["supervision"] = "pose" if model is not None else "bootstrap"
@@ -355,10 +380,11 @@ def _adapt(conf, image_dir, output, pairs, model, eval_model, eval_pairs, device
 
     # 3-4. fine-tuning with the guard, and the BatchNorm-only control
     image_size = training_size(conf["train"]["long_side"], image_dir, train_names)
-    weights = {"base": Path(conf["base"]["weights"])}
-    weights["bn_only"] = trainer.main(finetune_config(conf, output, image_dir, image_size, "batchnorm"),
-                                      resume=True, device=device)
-    lap("BatchNorm-only control")
+    weights = {"base": base_checkpoint(conf, output)}
+    if not is_sparse(conf["base"]["conf"]):
+        weights["bn_only"] = trainer.main(finetune_config(conf, output, image_dir, image_size, "batchnorm"),
+                                          resume=True, device=device)
+        lap("BatchNorm-only control")
     scores, best_step = {}, None  # rows the guard scored: the base at step 0, the adapted model at its best step
     if not conf["bn_only"]:
         config = finetune_config(conf, output, image_dir, image_size, "weights")
@@ -423,13 +449,15 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
                       conf["guard"]["threshold"], f"{row} (against the held-out F)")
     verdict = (f"The guard kept **{selected}** (best held-out inliers at step {best_step})." if kept else
                f"No {candidate} checkpoint beat the base on the held-out pairs: **the output is the base**, unchanged.")
+    frozen = f"BatchNorm {conf['train']['batchnorm']}" if "bn_only" in rows else "the detector frozen"
+    control = "; bn_only = the same steps with BatchNorm statistics only (no weight update)" if "bn_only" in rows else ""
     markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
                 f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
                 f"{source}: F for {len(reference['train'])} of {len(parse_pairs(files['train']))} training pairs; "
-                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}, BatchNorm "
-                f"{conf['train']['batchnorm']}.\n\n{verdict}\n\nHeld-out pairs ({len(holdout)}) scored against their F "
-                f"(inliers within {conf['guard']['threshold']:.2f} px); SfM of their {len(paired)} images; "
-                f"bn_only = the same steps with BatchNorm statistics only (no weight update).\n\n{report_table(rows)}\n\n"
+                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}, {frozen}.\n\n{verdict}\n\n"
+                f"Held-out pairs ({len(holdout)}) scored against their F (inliers within "
+                f"{conf['guard']['threshold']:.2f} px); SfM of their {len(paired)} images{control}.\n\n"
+                f"{report_table(rows)}\n\n"
                 f"Pictures: {', '.join(f'matches_{r}.png' for r in ('base', candidate))} (green: within the threshold "
                 "of the held-out F).\n")
     with atomic_write(output / "report.md") as tmp:

@@ -34,8 +34,8 @@ from ..data.pairs_dataset import SUPERVISIONS, PairDataset
 from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
 from ..io.supervision import read_supervision
-from ..losses import aspan_flow, correspondence, epipolar
-from ..models import ARCHITECTURES, architecture, get_conf
+from ..losses import aspan_flow, correspondence, epipolar, keypoint_epipolar
+from ..models import ARCHITECTURES, SPARSE_TRAINABLE, architecture, get_conf
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..models.wrapper import autocast as precision_autocast
 from ..viz import plot_curves
@@ -58,7 +58,8 @@ defaults = {
         "eval": None,  # {"collection", "images", "model", "pairs", "max_pairs", "epi_threshold"}
     },
     "loss": {**epipolar.defaults, "flow_weight": aspan_flow.FLOW_WEIGHT,  # ASpanFormer's flow loss
-             "correspondence": dict(correspondence.defaults)},
+             "correspondence": dict(correspondence.defaults),
+             "keypoint": dict(keypoint_epipolar.defaults)},  # the sparse matchers' epipolar loss
     "optim": {
         "lr": 1e-4, "weight_decay": 0.01, "betas": [0.9, 0.999],
         "warmup_steps": 0, "warmup_start": 0.1,  # linear warm-up from warmup_start·lr
@@ -139,6 +140,7 @@ def check_values(conf, source):
     number(loss["theta"], "loss.theta", above=0)
     number(loss["fine_scale"], "loss.fine_scale", above=0)
     check_segment_and_band(loss, data["train"], source)
+    check_sparse(conf, source)
     if data["image_size"] is not None:
         if not isinstance(data["image_size"], list) or len(data["image_size"]) != 2:
             raise config_io.ConfigError(f"{source}: 'data.image_size' must be [width, height], got "
@@ -157,6 +159,26 @@ def check_values(conf, source):
         if spec["max_pairs"] is not None:
             number(spec["max_pairs"], f"data.train[{index}].max_pairs", integer=True, minimum=1)
     check_evaluation(data["eval"], schedule["keep_best"], source)
+
+
+def is_sparse(conf):
+    """Whether the conf trains a sparse matcher (LightGlue on its frozen detector)."""
+    return get_conf(conf["model"]["conf"])["model"]["name"] in SPARSE_TRAINABLE
+
+
+def check_sparse(conf, source):
+    """A sparse matcher learns from F alone (pose or bootstrap supervision) and has no BatchNorm statistics to
+    re-estimate (its detector is frozen)."""
+    if not is_sparse(conf):
+        return
+    for index, spec in enumerate(conf["data"]["train"]):
+        if spec["supervision"] == "depth":
+            raise config_io.ConfigError(f"{source}: model.conf '{conf['model']['conf']}' is trained with the keypoint "
+                                        f"epipolar loss (pose or bootstrap supervision); data.train[{index}] is "
+                                        "depth-supervised.")
+    if conf["optim"]["update"] == "batchnorm":
+        raise config_io.ConfigError(f"{source}: optim.update 'batchnorm' re-estimates BatchNorm statistics, and "
+                                    f"model.conf '{conf['model']['conf']}' has none to train (its detector is frozen).")
 
 
 def check_segment_and_band(loss, datasets, source):
@@ -239,7 +261,8 @@ def build_datasets(conf, bootstrap_files=None):
         datasets.append(PairDataset(root / spec["images"], pairs, spec["supervision"],
                                     model=root / spec["model"] if spec["supervision"] != "bootstrap" else None,
                                     bootstrap=supervision_file, depth_root=root,
-                                    pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"], **size))
+                                    pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"],
+                                    grayscale=not is_sparse(conf), **size))
     return datasets
 
 
@@ -267,9 +290,15 @@ class MixtureBatches(torch.utils.data.Sampler):
 def build_network(conf):
     """(raw network, arch, variant) of the conf's matcher, with the base weights if given."""
     matcher = get_conf(conf["model"]["conf"])["model"]
+    if matcher["name"] in SPARSE_TRAINABLE:
+        from ..models import lightglue_peers
+        # without early stopping and point pruning, which would drop the log-assignment the loss needs
+        options = {**matcher, "weights": conf["model"]["weights"], "depth_confidence": -1, "width_confidence": -1}
+        return lightglue_peers.Matcher(options), matcher["name"], "lightglue"
     if matcher["name"] not in ARCHITECTURES:
         raise config_io.ConfigError(f"model.conf '{conf['model']['conf']}' is a {matcher['name']} conf; the trainer "
-                                    f"trains the detector-free architectures' confs ({', '.join(ARCHITECTURES)}).")
+                                    f"trains the detector-free architectures' confs ({', '.join(ARCHITECTURES)}) "
+                                    f"and the sparse {', '.join(SPARSE_TRAINABLE)}.")
     coarse = {"train_pad_num_gt_min": conf["model"]["train_pad_num_gt_min"]}
     if conf["model"]["train_coarse_percent"] is not None:
         coarse["train_coarse_percent"] = conf["model"]["train_coarse_percent"]
@@ -348,6 +377,8 @@ def training_loss(network, batch, loss_conf, autocast):
     of the architecture (coarse stride, fine reach, its own extra loss) comes from ``network``'s contract
     (``models.wrapper.LoFTRFamilyNetwork``).
     """
+    if getattr(network, "assignment", None) is not None:
+        return keypoint_training_loss(network, batch, loss_conf["keypoint"], autocast)
     data, hw_c = network_inputs(batch, network.coarse_stride)
     has_depth = batch["has_depth"].bool()
     if has_depth.any():
@@ -390,6 +421,28 @@ def training_loss(network, batch, loss_conf, autocast):
         terms[name] = value.detach()
     terms["matches"] = torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))
     return total, terms
+
+
+def keypoint_training_loss(network, batch, loss_conf, autocast):
+    """A sparse matcher's loss (``losses.keypoint_epipolar``): each pair's images cropped to their valid part (no
+    keypoint in the padding), matched with gradients, and its log-assignment's NLL of the pseudo ground truth
+    under the pair's F; the mean over the batch, and the image0 keypoints with a target per pair."""
+    losses, targeted = [], []
+    for b in range(len(batch["image0"])):
+        images = []
+        for side in "01":
+            valid = batch[f"mask{side}"][b]
+            height, width = int(valid.any(1).sum()), int(valid.any(0).sum())
+            images.append(batch[f"image{side}"][b:b + 1, :, :height, :width])
+        with autocast:
+            kpts0, kpts1, log_assignment = network.assignment(*images)
+        log_assignment = log_assignment.float()
+        targets0, unmatched1 = keypoint_epipolar.keypoint_targets(kpts0, kpts1, batch["F"][b], log_assignment[:-1, :-1],
+                                                                  loss_conf["band"])
+        losses.append(keypoint_epipolar.assignment_loss(log_assignment, targets0, unmatched1, loss_conf["balance"]))
+        targeted.append((targets0 >= 0).sum())
+    loss = torch.stack(losses).mean()
+    return loss, {"keypoint_epipolar": loss.detach(), "matches": torch.stack(targeted).float().mean()}
 
 
 class TrainingObjective(torch.nn.Module):
