@@ -112,6 +112,11 @@ def default_device(device=None):
     return device
 
 
+def is_sparse_trainable(conf_name):
+    """Whether a registry conf is a sparse matcher SCENES fine-tunes (``SPARSE_TRAINABLE``)."""
+    return get_conf(conf_name)["model"]["name"] in SPARSE_TRAINABLE
+
+
 def get_conf(name_or_conf, **model_overrides):
     """A deep copy of a named conf (or of the given conf dict), with ``model`` keys overridden."""
     if isinstance(name_or_conf, str):

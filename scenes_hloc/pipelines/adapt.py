@@ -44,7 +44,7 @@ from ..io.colmap import posed_images, read_model
 from ..io.pairs import parse_pairs, unique_unordered, write_pairs
 from ..io.supervision import read_supervision, write_supervision
 from ..matching import match_image_pair, read_image
-from ..models import SPARSE_TRAINABLE, get_conf, load_model
+from ..models import get_conf, is_sparse_trainable, load_model
 from ..models.checkpoint import read_checkpoint, save_checkpoint
 from ..training import bootstrap, distributed, trainer
 from ..viz import plot_matches
@@ -195,7 +195,7 @@ def sfm_summary(output, image_dir, pairs, names, matcher_conf, weights, device=N
     dense = copy.deepcopy(match_dense.confs["scenes_base"])
     registry = get_conf(matcher_conf)
     dense["model"].update(conf=matcher_conf, weights=str(weights))
-    if is_sparse(matcher_conf):  # LightGlue has no coarse threshold, and its detector reads colour
+    if is_sparse_trainable(matcher_conf):  # LightGlue has no coarse threshold, and its detector reads colour
         dense["model"]["match_threshold"] = None
     dense["preprocessing"].update(resize_max=registry["preprocessing"]["resize_max"],
                                   grayscale=registry["preprocessing"]["grayscale"])
@@ -243,11 +243,6 @@ def report_table(rows):
     return "\n".join(lines)
 
 
-def is_sparse(conf_name):
-    """A sparse base (LightGlue on a frozen detector): fine-tuned with the keypoint loss, no BatchNorm control."""
-    return get_conf(conf_name)["model"]["name"] in SPARSE_TRAINABLE
-
-
 def base_checkpoint(conf, output):
     """The base's weights as a file: its checkpoint, or for a sparse conf's bundled weights their export."""
     if conf["base"]["weights"] is not None:
@@ -263,7 +258,7 @@ def base_checkpoint(conf, output):
 def resolve(conf, teacher_conf, model):
     """The configuration with its defaults filled in: base weights, teacher, supervision."""
     conf = copy.deepcopy(conf)
-    sparse = is_sparse(conf["base"]["conf"])
+    sparse = is_sparse_trainable(conf["base"]["conf"])
     if sparse and conf["bn_only"]:
         raise config_io.ConfigError(f"--bn-only re-estimates BatchNorm statistics, and '{conf['base']['conf']}' has "
                                     "none to adapt (LightGlue on a frozen detector).")
@@ -381,7 +376,7 @@ def _adapt(conf, image_dir, output, pairs, model, eval_model, eval_pairs, device
     # 3-4. fine-tuning with the guard, and the BatchNorm-only control
     image_size = training_size(conf["train"]["long_side"], image_dir, train_names)
     weights = {"base": base_checkpoint(conf, output)}
-    if not is_sparse(conf["base"]["conf"]):
+    if not is_sparse_trainable(conf["base"]["conf"]):
         weights["bn_only"] = trainer.main(finetune_config(conf, output, image_dir, image_size, "batchnorm"),
                                           resume=True, device=device)
         lap("BatchNorm-only control")

@@ -35,7 +35,7 @@ from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
 from ..io.supervision import read_supervision
 from ..losses import aspan_flow, correspondence, epipolar, keypoint_epipolar
-from ..models import ARCHITECTURES, SPARSE_TRAINABLE, architecture, get_conf
+from ..models import ARCHITECTURES, SPARSE_TRAINABLE, architecture, get_conf, is_sparse_trainable
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..models.wrapper import autocast as precision_autocast
 from ..viz import plot_curves
@@ -161,15 +161,10 @@ def check_values(conf, source):
     check_evaluation(data["eval"], schedule["keep_best"], source)
 
 
-def is_sparse(conf):
-    """Whether the conf trains a sparse matcher (LightGlue on its frozen detector)."""
-    return get_conf(conf["model"]["conf"])["model"]["name"] in SPARSE_TRAINABLE
-
-
 def check_sparse(conf, source):
     """A sparse matcher learns from F alone (pose or bootstrap supervision) and has no BatchNorm statistics to
     re-estimate (its detector is frozen)."""
-    if not is_sparse(conf):
+    if not is_sparse_trainable(conf["model"]["conf"]):
         return
     for index, spec in enumerate(conf["data"]["train"]):
         if spec["supervision"] == "depth":
@@ -262,7 +257,7 @@ def build_datasets(conf, bootstrap_files=None):
                                     model=root / spec["model"] if spec["supervision"] != "bootstrap" else None,
                                     bootstrap=supervision_file, depth_root=root,
                                     pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"],
-                                    grayscale=not is_sparse(conf), **size))
+                                    grayscale=not is_sparse_trainable(conf["model"]["conf"]), **size))
     return datasets
 
 
