@@ -342,13 +342,15 @@ def build_parser():
     prep.set_defaults(run=_prepare_stereo_rig)
 
     planes = commands.add_parser(
-        "prepare-photo-planes", help="photographs -> posed collection with exact depth (each a plane seen by random cameras)",
+        "prepare-photo-planes",
+        help="photographs -> posed collection with exact depth (each a plane seen by random cameras)",
         description="Render every photograph of a folder as a textured plane from random viewpoints, with depth maps, "
                     "a COLMAP model and pairs (README: pre-training on photographs).")
     planes.add_argument("--source", required=True,
                         help="folder of photographs, or 'skimage' for the photographs scikit-image ships")
     planes.add_argument("--output", type=Path, required=True)
-    planes.add_argument("--views", type=number_argument(integer=True, minimum=2), help="views per photograph (default 6)")
+    planes.add_argument("--views", type=number_argument(integer=True, minimum=2),
+                        help="views per photograph (default 6)")
     planes.add_argument("--image-size", type=number_argument(integer=True, minimum=16), nargs=2, metavar=("W", "H"),
                         help="view size (default 320 240)")
     planes.add_argument("--focal", type=number_argument(above=0), help="focal length in px (default 250)")

@@ -152,7 +152,8 @@ def _posed_pair(seed, width=64, height=48):
     K = intrinsics(focal=50.0, width=width, height=height)
     if seed == -1:
         R = cv2.Rodrigues(np.array([0.0, math.radians(75), 0.0]))[0]
-        return torch.from_numpy(K)[None], torch.from_numpy(R)[None], torch.tensor([[-1.0, 0.1, 0.5]], dtype=torch.float64)
+        t = torch.tensor([[-1.0, 0.1, 0.5]], dtype=torch.float64)
+        return torch.from_numpy(K)[None], torch.from_numpy(R)[None], t
     rng = np.random.default_rng(seed)
     (R0, t0), (R1, t1) = random_pose(rng, 20, 1.0), random_pose(rng, 20, 1.0)
     R, t = relative_pose(*(torch.from_numpy(x)[None] for x in (R0, t0, R1, t1)))

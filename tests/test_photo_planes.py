@@ -21,7 +21,8 @@ def planes(tmp_path_factory):
 def test_views_are_the_photographs_at_their_poses_and_depths(planes):
     images = posed_images(read_model(planes / "sparse"))
     pairs = parse_pairs(planes / "pairs-train.txt")
-    assert len(images) == 3 * len(photo_planes.SKIMAGE_PHOTOS) and 6 <= len(pairs) <= 3 * (len(photo_planes.SKIMAGE_PHOTOS) - 2)
+    num_photos = len(photo_planes.SKIMAGE_PHOTOS)
+    assert len(images) == 3 * num_photos and 6 <= len(pairs) <= 3 * (num_photos - 2)
     ys, xs = np.mgrid[4:240:4, 4:320:4]
     grid = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
     correlations = []
@@ -102,7 +103,8 @@ def test_a_finished_collection_is_reused_and_other_settings_are_refused(planes):
     written = (planes / "sparse" / "images.bin").stat().st_mtime_ns
     assert photo_planes.main({"views_per_photo": 3}, "skimage", planes) == planes
     assert (planes / "sparse" / "images.bin").stat().st_mtime_ns == written
-    with pytest.raises(ConfigError, match=r"collection\.json was made with another configuration \(conf\.views_per_photo: 3 -> 4\)"):
+    changed = r"collection\.json was made with another configuration \(conf\.views_per_photo: 3 -> 4\)"
+    with pytest.raises(ConfigError, match=changed):
         photo_planes.main({"views_per_photo": 4}, "skimage", planes)
     with pytest.raises(ConfigError, match="views_per_fotograph"):
         photo_planes.main({"views_per_fotograph": 4}, "skimage", planes)

@@ -211,7 +211,8 @@ def main(conf, source, output, licences=None):
     split = len(groups) - conf["val_photos"]
     for name, members in (("train", groups[:split]), ("val", groups[split:])):
         write_pairs(output / f"pairs-{name}.txt", [pair for pairs in members for pair in pairs])
-    write_posed_model(output / "sparse", names, [K] * len(names), rotations, translations, [(width, height)] * len(names))
+    write_posed_model(output / "sparse", names, [K] * len(names), rotations, translations,
+                      [(width, height)] * len(names))
     record = {"conf": conf, "photographs": {p.name: (licences or {}).get(p.name, "unknown") for p in photos},
               "source": source_name, "val_photographs": [p.name for p in photos[split:]]}
     with atomic_write(output / "collection.json") as tmp:
