@@ -192,12 +192,15 @@ def test_torchrun_trains_two_cpu_ranks_in_sync(indoor_320, tmp_path):
     assert (output / "model.pt").exists()
 
 
-def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
+def _network_and_batch(collection):
+    """(the base network in train mode, two pose-supervised pairs, no autocast): one loss evaluation's inputs."""
     torch.manual_seed(0)
-    network, _, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
-    network.train()
-    batch = _pose_batch(indoor_320)
-    no_autocast = torch.autocast("cpu", enabled=False)
+    network, _, _ = trainer.build_network(trainer.load_config(_config(collection, "unused")))
+    return network.train(), _pose_batch(collection), torch.autocast("cpu", enabled=False)
+
+
+def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
+    network, batch, no_autocast = _network_and_batch(indoor_320)
     base = {**trainer.defaults["loss"]}
     coarse_only, terms = trainer.training_loss(network, batch, {**base, "lambda": 0.0}, no_autocast)
     assert coarse_only.item() == pytest.approx(terms["coarse_epipolar"].item())
@@ -210,11 +213,7 @@ def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
 
 
 def test_segment_and_band_train_with_pose_supervision_only(indoor_320):
-    torch.manual_seed(0)
-    network, _, _ = trainer.build_network(trainer.load_config(_config(indoor_320, "unused")))
-    network.train()
-    batch = _pose_batch(indoor_320)
-    no_autocast = torch.autocast("cpu", enabled=False)
+    network, batch, no_autocast = _network_and_batch(indoor_320)
     base = {**trainer.defaults["loss"], "lambda": 0.0}
     plain, _ = trainer.training_loss(network, batch, base, no_autocast)
     narrowed, _ = trainer.training_loss(network, batch, {**base, "segment": True, "depth_range": [0.5, 20.0],
