@@ -57,6 +57,11 @@ def signed_line_distance(F, points0, points1):
     return lines @ homogeneous1.T, lines
 
 
+def line_direction(lines):
+    """Unit direction u = (-b, a) [N, L, 2] along each unit-normal line (a, b, c) [N, L, 3]."""
+    return torch.stack([-lines[..., 1], lines[..., 0]], -1)
+
+
 def segment_extent(lines, points0, K0, K1, R, t, depth_range=None):
     """Where on its epipolar line the match of each image0 point can lie: (τ_min, τ_max) [N, L] in pixels along
     the line direction u = (-b, a) of each unit line (a, b, c), τ = x·u.
@@ -80,7 +85,7 @@ def segment_extent(lines, points0, K0, K1, R, t, depth_range=None):
     hi_at_horizon = (nz < 0) & (horizon <= hi)
     lo, hi = torch.where(lo_at_horizon, horizon, lo), torch.where(hi_at_horizon, horizon, hi)
     empty = (lo >= hi) | ((nz == 0) & (mz <= 0))
-    u = torch.stack([-lines[..., 1], lines[..., 0]], -1)
+    u = line_direction(lines)
 
     def along(s, at_horizon):
         point = torch.where(torch.isinf(s)[..., None], n, m + s.nan_to_num(posinf=0.0)[..., None] * n)
@@ -151,7 +156,7 @@ def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, theta=defaults["
     if conf["segment"]:
         tau_min, tau_max = segment_extent(lines.double(), points0.double(), *(x.double() for x in pose),
                                           conf["depth_range"])
-        tau1 = torch.stack([-lines[..., 1], lines[..., 0]], -1).double() @ points1.double().T  # [N, L, S]
+        tau1 = line_direction(lines).double() @ points1.double().T  # [N, L, S]
         excess = (tau_min[..., None] - tau1).clamp(min=0) + (tau1 - tau_max[..., None]).clamp(min=0)
         distance = torch.hypot(distance.double(), excess).to(F.dtype)
     if conf["band"] == "propagated":

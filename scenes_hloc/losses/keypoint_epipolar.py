@@ -9,6 +9,8 @@ image0 to image1 (x1ᵀ F x0 = 0).
 """
 import torch
 
+from .epipolar import signed_line_distance
+
 defaults = {
     "band": 3.0,  # px at the input: LightGlue's own ground truth counts reprojections within 3 px
     "balance": 0.5,  # weight of the matched term against the mean of the two unmatched terms
@@ -17,9 +19,7 @@ defaults = {
 
 def keypoint_line_distances(kpts0, kpts1, F):
     """Distance [M, N] (px) of each image1 keypoint kpts1 [N, 2] to the epipolar line F·x0 of each kpts0 [M, 2]."""
-    lines = torch.cat([kpts0, torch.ones_like(kpts0[:, :1])], 1) @ F.T  # [M, 3]
-    lines = lines / lines[:, :2].norm(dim=1, keepdim=True).clamp(min=1e-12)
-    return (lines @ torch.cat([kpts1, torch.ones_like(kpts1[:, :1])], 1).T).abs()
+    return signed_line_distance(F[None], kpts0, kpts1)[0][0].abs()
 
 
 def keypoint_targets(kpts0, kpts1, F, scores, band=defaults["band"]):
