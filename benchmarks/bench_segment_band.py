@@ -11,7 +11,9 @@ the noise costs (clean − noisy AUC@10) that each option wins back.
 Before training, the diagnostic: the base model's pseudo ground truth on the first train pairs of seed 11's
 rendering, against the depth-warped true cells: candidate cells per source cell, how often the true cell is among
 them, and the share of targets (the on-line argmax) more than one cell from the true match or missing, for each
-option (the band's σ 2° in both cases), clean and at 2°.
+option, with F from clean poses, from poses perturbed by 2° (the band's σ 2° in both cases), and bootstrapped by
+the base with the demo's rules (the band from the RANSAC inliers' residuals, the segment from the pose recovered
+with the collection's intrinsics; the pairs the bootstrap accepts).
 """
 import argparse
 from pathlib import Path
@@ -19,11 +21,11 @@ from pathlib import Path
 import torch
 
 from scenes_hloc.data.pairs_dataset import PairDataset
-from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.io.pairs import parse_pairs, write_pairs
 from scenes_hloc.losses import correspondence, epipolar
 from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.pipelines import demo
-from scenes_hloc.training import trainer
+from scenes_hloc.training import bootstrap, trainer
 
 ROWS = ("scenes_pose", "scenes_pose_segment", "scenes_pose_noise2deg", "scenes_pose_noise2deg-segment",
         "scenes_pose_noise2deg-band", "scenes_pose_noise2deg-segment-band")
@@ -33,20 +35,26 @@ OPTIONS = {"plain": {}, "segment": {"segment": True},
 
 
 @torch.no_grad()
-def pseudo_ground_truth_errors(collection, num_pairs, noise_deg, loss_confs):
+def pseudo_ground_truth_errors(collection, pairs, loss_confs, noise_deg=0.0, bootstrap_file=None):
     """{option: (candidate cells per supervised source cell, share of source cells whose true cell is a candidate,
-    share of argmax targets > 1 cell from the truth)} of the base model on the collection's first ``num_pairs`` train
-    pairs at the demo's 320×240 (source cells with a depth-warped true cell)."""
+    share of argmax targets > 1 cell from the truth)} of the base model on ``pairs`` of the collection at the demo's
+    320×240 (source cells with a depth-warped true cell), F from the poses perturbed by ``noise_deg``, or the
+    accepted pairs' bootstrapped F of ``bootstrap_file`` (their pose recovered with the collection's intrinsics)."""
     conf = trainer.load_config({"model": {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt")},
                                 "data": {"image_size": list(demo.conf["image_size"]),
                                          "train": [{"collection": str(collection)}]}})
     network = trainer.build_network(conf)[0].eval()
-    dataset = PairDataset(collection / "images", parse_pairs(collection / "pairs-train.txt")[:num_pairs], "depth",
-                          model=collection / "sparse", depth_root=collection, image_size=demo.conf["image_size"],
-                          pose_noise_deg=noise_deg, seed=demo.conf["seed"])
+    size = {"model": collection / "sparse", "image_size": demo.conf["image_size"]}
+    supervision = None
+    if bootstrap_file is not None:
+        supervision = PairDataset(collection / "images", pairs, "bootstrap", bootstrap=bootstrap_file, **size)
+        pairs = supervision.pairs
+    truth_dataset = PairDataset(collection / "images", pairs, "depth", depth_root=collection, pose_noise_deg=noise_deg,
+                                seed=demo.conf["seed"], **size)
     totals = {name: [0, 0, 0, 0] for name in loss_confs}  # candidates, truth covered, wrong targets, source cells
-    for index in range(len(dataset)):
-        batch = torch.utils.data.default_collate([dataset[index]])
+    for index in range(len(truth_dataset)):
+        batch = torch.utils.data.default_collate([truth_dataset[index]])
+        supervised = batch if supervision is None else torch.utils.data.default_collate([supervision[index]])
         data, hw_c = trainer.network_inputs(batch, network.coarse_stride)
         network(data)
         truth = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1")}
@@ -55,9 +63,12 @@ def pseudo_ground_truth_errors(collection, num_pairs, noise_deg, loss_confs):
         true_cell = truth["conf_matrix_gt"][0].float().argmax(-1)
         has_truth = truth["conf_matrix_gt"][0].any(-1)
         cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
-        pose = tuple(batch[k] for k in ("K0", "K1", "R_supervision", "t_supervision"))
+        pose = tuple(supervised[k] for k in ("K0", "K1", "R_supervision", "t_supervision"))
         for name, loss_conf in loss_confs.items():
-            on_line = epipolar.epipolar_cell_mask(batch["F"], hw_c, hw_c, cell, cell, pose=pose, conf=loss_conf)
+            directions = epipolar.band_directions(pose, supervised["bootstrapped"], supervised["F_directions"],
+                                                  {**epipolar.defaults, **loss_conf}["pose_sigma_deg"])
+            on_line = epipolar.epipolar_cell_mask(supervised["F"], hw_c, hw_c, cell, cell, pose=pose,
+                                                  F_directions=directions, conf=loss_conf)
             target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"].double(), on_line)
             rows = rows[0] & has_truth
             chosen = target[0].float().argmax(-1)
@@ -83,11 +94,14 @@ def main():
     print(f"pseudo ground truth of the base model on {args.diagnostic_pairs} train pairs (seed {settings['seed']}), "
           "against the depth-warped true cell\n\n| poses | option | candidate cells / source cell | true cell a "
           "candidate (%) | target > 1 cell off or none (%) |\n|---|---|---|---|---|")
-    for noise in (0.0, 2.0):
-        for name, (candidates, covered, wrong) in pseudo_ground_truth_errors(drone, args.diagnostic_pairs, noise,
-                                                                             OPTIONS).items():
-            print(f"| {'clean' if noise == 0 else f'{noise:g}° noise'} | {name} | {candidates:.1f} | {covered:.1f} | "
-                  f"{wrong:.1f} |")
+    pairs = parse_pairs(drone / "pairs-train.txt")[:args.diagnostic_pairs]
+    pairs_file = write_pairs(args.output / "segment-band-diagnostic-pairs.txt", pairs)
+    bootstrap_file = bootstrap.main(settings["bootstrap"], demo.learned_conf(PACKAGED_WEIGHTS / "scenes_base.pt"),
+                                    drone / "images", pairs_file, args.output / "segment-band-diagnostic-bootstrap.h5")
+    sources = {"clean": {}, "2° noise": {"noise_deg": 2.0}, "bootstrapped F": {"bootstrap_file": bootstrap_file}}
+    for label, source in sources.items():
+        for name, (candidates, covered, wrong) in pseudo_ground_truth_errors(drone, pairs, OPTIONS, **source).items():
+            print(f"| {label} | {name} | {candidates:.1f} | {covered:.1f} | {wrong:.1f} |")
 
     _, summary = demo.run_seeds(args.output, args.seeds, ("base", "bn_adapt", *ROWS), {"split": args.split})
     print(f"\nsegment and band on the {args.split} split, {demo.conf['test_pairs']} pairs per seed")

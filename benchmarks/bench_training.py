@@ -54,7 +54,7 @@ def step_times(conf_name, size, precision, batch_size, steps, collection, pairs,
     dataset = PairDataset(collection / "images", pairs * batch_size, "pose", model=collection / "sparse",
                           image_size=list(size))
     batch = torch.utils.data.default_collate([dataset[i] for i in range(batch_size)])
-    for key in ("F", "K0", "K1", "T_0to1", "R_supervision", "t_supervision"):
+    for key in trainer.FLOAT64_KEYS:
         batch[key] = batch[key].float()
     context = autocast(precision, "cpu")
     optimizer = torch.optim.AdamW(network.parameters(), lr=1e-6)

@@ -135,6 +135,43 @@ def estimate_relative_pose(kpts0, kpts1, K0, K1, threshold=0.5, confidence=0.999
     return best[1], best[2], best[3]
 
 
+def hartley_normalization(points):
+    """T [3, 3] moving points [N, 2] to their centroid and scaling their mean distance from it to √2."""
+    centre = points.mean(0)
+    scale = np.sqrt(2) / max(np.linalg.norm(points - centre, axis=1).mean(), 1e-12)
+    return np.array([[scale, 0, -scale * centre[0]], [0, scale, -scale * centre[1]], [0, 0, 1.0]])
+
+
+def fundamental_uncertainty(F, kpts0, kpts1):
+    """First-order uncertainty of a fundamental matrix from the residuals of the matches it was fitted to.
+
+    F: [3, 3] (x1ᵀ F x0 = 0); kpts0, kpts1: [M, 2] its inlier matches (M > 7), pixels. In Hartley-normalised
+    coordinates the algebraic residuals e = A·f (f the unit vector of F) of the least-squares fit give
+    σ² = Σe² / (M − 7) and the covariance σ²·(AᵀA)⁺ restricted to F's 7 degrees of freedom (orthogonal to
+    f, which fixes the scale, and to the gradient of det F, which keeps the rank 2). Returns [7, 3, 3]: its
+    principal perturbations scaled to one standard deviation each, in the scale of the given F, so that
+    F + Σ_k ξ_k·D_k with ξ ~ N(0, I) is F's first-order distribution.
+    """
+    kpts0, kpts1 = np.asarray(kpts0, np.float64).reshape(-1, 2), np.asarray(kpts1, np.float64).reshape(-1, 2)
+    if len(kpts0) <= 7:
+        raise ValueError(f"The uncertainty of F needs more than 7 matches, got {len(kpts0)}.")
+    T0, T1 = hartley_normalization(kpts0), hartley_normalization(kpts1)
+    h0 = np.c_[kpts0, np.ones(len(kpts0))] @ T0.T
+    h1 = np.c_[kpts1, np.ones(len(kpts1))] @ T1.T
+    F_normalized = np.linalg.inv(T1).T @ np.asarray(F, np.float64) @ np.linalg.inv(T0)
+    scale = np.linalg.norm(F_normalized)
+    f = (F_normalized / scale).ravel()
+    A = (h1[:, :, None] * h0[:, None, :]).reshape(-1, 9)  # row i · vec(F) = x1_iᵀ F x0_i
+    variance = np.sum((A @ f) ** 2) / (len(A) - 7)
+    rows = f.reshape(3, 3)
+    cofactor = np.stack([np.cross(rows[(i + 1) % 3], rows[(i + 2) % 3]) for i in range(3)])  # ∂det F / ∂F
+    constraints = np.linalg.qr(np.stack([f, cofactor.ravel()], 1))[0]  # [9, 2] orthonormal
+    basis = np.linalg.svd(np.eye(9) - constraints @ constraints.T)[0][:, :7]  # [9, 7]: the free directions
+    eigenvalues, eigenvectors = np.linalg.eigh(basis.T @ A.T @ A @ basis)
+    directions = (basis @ eigenvectors) * np.sqrt(variance / np.maximum(eigenvalues, 1e-300))  # [9, 7]
+    return np.stack([scale * T1.T @ d.reshape(3, 3) @ T0 for d in directions.T])
+
+
 def warp_points_with_depth(kpts0, depth0, K0, K1, T_0to1, depth1=None, depth_tolerance=0.05):
     """Where pixels of image0 land in image1, given depth and relative pose.
 

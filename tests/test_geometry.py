@@ -122,3 +122,40 @@ def test_ransac_on_degenerate_matches_is_a_counted_failure_not_a_crash(monkeypat
     monkeypatch.setattr(cv2, "findEssentialMat", degenerate)
     _, (K0, R0, t0, K1, R1, t1, kpts0, kpts1) = _scene_tensors(5)
     assert estimate_relative_pose(kpts0.numpy(), kpts1.numpy(), K0.numpy(), K1.numpy()) is None
+
+
+def test_fundamental_uncertainty_matches_the_spread_of_refits():
+    """The first-order spread of F from one fit's inlier residuals against the spread of the line distances of
+    300 least-squares refits under fresh pixel noise (the normalised eight-point algorithm: what the
+    uncertainty is derived for)."""
+    import cv2
+    from scenes_hloc.geometry import fundamental_uncertainty
+    _, ((K0, R0, t0), (K1, R1, t1)), kpts0, kpts1 = two_view_scene(1, num_points=200)
+    probes0 = np.array([[50.0, 60.0], [320.0, 240.0], [600.0, 400.0]])
+    R, t = (x.numpy() for x in relative_pose(*(torch.from_numpy(x) for x in (R0, t0, R1, t1))))
+    probes1 = np.array([[300.0, 100.0], [100.0, 300.0], [500.0, 50.0]])
+    rng = np.random.default_rng(0)
+
+    def distances(F):
+        lines = np.c_[probes0, np.ones(3)] @ F.T
+        return (lines * np.c_[probes1, np.ones(3)]).sum(1) / np.hypot(lines[:, 0], lines[:, 1])
+
+    fits, predicted = [], []
+    for trial in range(300):
+        noisy0, noisy1 = (k + rng.normal(0, 0.7, k.shape) for k in (kpts0, kpts1))
+        F = cv2.findFundamentalMat(noisy0, noisy1, cv2.FM_8POINT)[0]
+        fits.append(distances(F))
+        if trial < 20:
+            directions = fundamental_uncertainty(F, noisy0, noisy1)
+            assert directions.shape == (7, 3, 3)
+            step = 1e-4
+            for D in directions:  # F stays rank 2 to first order
+                rate = (np.linalg.det(F + step * D) - np.linalg.det(F - step * D)) / (2 * step)
+                assert abs(rate) < 1e-6 * np.linalg.norm(D) * np.linalg.norm(F) ** 2
+            derivatives = [(distances(F + step * D) - distances(F - step * D)) / (2 * step) for D in directions]
+            predicted.append(np.sqrt(np.sum(np.square(derivatives), 0)))
+    measured = np.std(fits, 0)
+    assert measured.min() > 0.05  # pixels: the noise does move the lines
+    np.testing.assert_allclose(np.mean(predicted, 0), measured, rtol=0.25)
+    with pytest.raises(ValueError, match="more than 7 matches"):
+        fundamental_uncertainty(F, kpts0[:7], kpts1[:7])

@@ -227,25 +227,38 @@ def test_segment_keeps_the_cell_of_every_true_match_in_range():
 
 def test_propagated_band_matches_the_spread_under_pose_noise():
     from scenes_hloc.data.pairs_dataset import perturb_pose
-    from scenes_hloc.losses.epipolar import line_distance_std, signed_line_distance
+    from scenes_hloc.losses.epipolar import (band_directions, line_distance_std, pose_fundamental_directions,
+                                             signed_line_distance)
     K, R, t = _posed_pair(3)
     points0 = torch.tensor([[10.0, 12.0], [40.0, 30.0]], dtype=torch.float64)
     points1 = torch.tensor([[20.0, 20.0], [50.0, 8.0], [5.0, 40.0]], dtype=torch.float64)
     degrees = 0.3
-    predicted = line_distance_std(K, K, R, t, points0, points1, [math.radians(degrees)] * 2)[0]
+    F = fundamental_from_pose(K, K, R, t)
+    F = F / F.norm()
+    directions = pose_fundamental_directions(K, K, R, t, [math.radians(degrees)] * 2)
+    predicted = line_distance_std(F, directions, points0, points1)[0]
+    assert torch.allclose(line_distance_std(3 * F, 3 * directions, points0, points1)[0], predicted)
     rng = np.random.default_rng(0)
     samples = []
     for _ in range(3000):
         R_noisy, t_noisy = perturb_pose(R[0].numpy(), t[0].numpy(), degrees, rng)
-        F = fundamental_from_pose(K, K, torch.from_numpy(R_noisy)[None], torch.from_numpy(t_noisy)[None])
-        samples.append(signed_line_distance(F, points0, points1)[0][0])
+        F_noisy = fundamental_from_pose(K, K, torch.from_numpy(R_noisy)[None], torch.from_numpy(t_noisy)[None])
+        samples.append(signed_line_distance(F_noisy, points0, points1)[0][0])
     measured = torch.stack(samples).std(0)
     assert predicted.min() > 0.05  # pixels: the noise does move the lines
     assert torch.allclose(predicted, measured, rtol=0.1)
-    F = fundamental_from_pose(K, K, R, t)
-    conf = {"band": "propagated", "pose_sigma_deg": [2.0, 2.0]}
-    band = epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), pose=(K, K, R, t), conf=conf)
+    conf = {"band": "propagated"}
+    pose = (K, K, R, t)
+    wide = band_directions(pose, torch.tensor([False]), torch.zeros(1, 7, 3, 3, dtype=torch.float64), [2.0, 2.0])
+    band = epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), pose=pose, F_directions=wide, conf=conf)
     fixed = epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0))
     assert (fixed <= band).all() and band.sum() > fixed.sum()
-    with pytest.raises(ValueError, match="supervising pose"):
+    # a bootstrapped sample keeps the dataset's directions (here none: the fixed band)
+    bootstrapped = band_directions(pose, torch.tensor([True]), torch.zeros(1, 7, 3, 3, dtype=torch.float64),
+                                   [2.0, 2.0])
+    assert torch.equal(epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), F_directions=bootstrapped,
+                                          conf=conf), fixed)
+    with pytest.raises(ValueError, match="uncertainty of F"):
         epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), conf=conf)
+    with pytest.raises(ValueError, match="relative pose behind F"):
+        epipolar_cell_mask(F, (6, 8), (6, 8), (8.0, 8.0), (8.0, 8.0), conf={"segment": True})

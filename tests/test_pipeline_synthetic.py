@@ -10,11 +10,11 @@ import torch
 from scenes_hloc.cli import main as cli
 from scenes_hloc.data.depth import depth_path, grid_correspondences, ground_truth_matches, read_depth
 from scenes_hloc.data.pairs_dataset import PairDataset, perturb_pose
-from scenes_hloc.geometry import epipolar_line_distance
+from scenes_hloc.geometry import epipolar_errors, epipolar_line_distance
 from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.h5 import write_raw_matches
 from scenes_hloc.io.pairs import parse_pairs
-from scenes_hloc.io.supervision import read_supervision
+from scenes_hloc.io.supervision import read_inliers, read_supervision
 from scenes_hloc.training import bootstrap
 
 
@@ -54,6 +54,11 @@ def test_bootstrap_estimates_consistent_fundamentals_and_resumes(indoor_320, tmp
                                             read_depth(depth_path(indoor_320, name1)), images[name0], images[name1])
         distance = epipolar_line_distance(torch.from_numpy(kpts0), torch.from_numpy(kpts1), torch.from_numpy(F))
         assert distance.median() < 3.0, (name0, name1)
+    inliers = read_inliers(output)  # stored with each accepted F: within the RANSAC threshold of it
+    assert set(inliers) == set(supervision)
+    for pair, (kpts0, kpts1) in inliers.items():
+        assert len(kpts0) >= conf["min_inliers"]
+        assert epipolar_errors(kpts0, kpts1, supervision[pair]).max() < 2 * conf["ransac_threshold"]
     modified = output.stat().st_mtime_ns
     bootstrap.main(conf, "sift", indoor_320 / "images", pairs_file, output)  # everything done: nothing to redo
     assert output.stat().st_mtime_ns == modified

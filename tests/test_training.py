@@ -32,7 +32,7 @@ def _pose_batch(collection):
     dataset = PairDataset(collection / "images", parse_pairs(collection / "pairs-train.txt")[:2], "pose",
                           model=collection / "sparse", image_size=[160, 128])
     batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
-    for key in ("F", "K0", "K1", "T_0to1"):
+    for key in trainer.FLOAT64_KEYS:
         batch[key] = batch[key].float()
     return batch
 
@@ -212,7 +212,7 @@ def test_loss_options_lambda_extremes_and_no_argmax(indoor_320):
     assert all(torch.isfinite(p.grad).all() for p in network.parameters() if p.grad is not None)
 
 
-def test_segment_and_band_train_with_pose_supervision_only(indoor_320):
+def test_segment_and_band_train_with_pose_supervision(indoor_320):
     network, batch, no_autocast = _network_and_batch(indoor_320)
     base = {**trainer.defaults["loss"], "lambda": 0.0}
     plain, _ = trainer.training_loss(network, batch, base, no_autocast)
@@ -222,12 +222,60 @@ def test_segment_and_band_train_with_pose_supervision_only(indoor_320):
     assert torch.isfinite(narrowed) and narrowed.item() != pytest.approx(plain.item())
     narrowed.backward()
     assert all(torch.isfinite(p.grad).all() for p in network.parameters() if p.grad is not None)
-    conf = _config(indoor_320, "unused", loss={"segment": True})
-    conf["data"]["train"] = [{"collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": "x.h5"}]
-    with pytest.raises(ConfigError, match=r"data\.train\[0\] is bootstrap-supervised"):
-        trainer.load_config(conf)
     with pytest.raises(ConfigError, match="depth_range"):
         trainer.load_config(_config(indoor_320, "unused", loss={"depth_range": [5.0, 1.0]}))
+
+
+def test_segment_and_band_train_with_bootstrapped_supervision(indoor_320, tmp_path):
+    """A bootstrapped F brings its uncertainty (from the stored inliers) and, with the collection's intrinsics, the
+    pose recovered from it: close to the true relative pose, and both options train on it."""
+    from scenes_hloc.data.pairs_dataset import recover_pose
+    from scenes_hloc.geometry import fundamental_from_pose, rotation_error, translation_error
+    from scenes_hloc.io.supervision import read_inliers, write_supervision
+    from scenes_hloc.training import bootstrap
+    supervision = bootstrap.main({"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}, get_conf("sift"),
+                                 indoor_320 / "images", indoor_320 / "pairs-train.txt", tmp_path / "sift.h5")
+    spec = {"collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(supervision)}
+    options = {"segment": True, "band": "propagated", "lambda": 0.0}
+    conf = trainer.load_config(_config(indoor_320, "unused", loss=options, data={"train": [spec]}))
+    dataset = trainer.build_datasets(conf)[0]
+    poses = PairDataset(indoor_320 / "images", dataset.pairs, "pose", model=indoor_320 / "sparse",
+                        image_size=[160, 128])
+    inliers = read_inliers(supervision)
+    well_supported = [i for i, pair in enumerate(dataset.pairs) if len(inliers[pair][0]) >= 100]
+    assert len(well_supported) >= 3
+    for index in well_supported:
+        recovered, true = dataset[index], poses[index]
+        assert rotation_error(true["R_supervision"], recovered["R_supervision"]) < 2.0
+        # F alone is weak on the direction of t (up to 24° here), and cheirality keeps its sign
+        assert translation_error(true["t_supervision"], recovered["t_supervision"]) < 45.0
+        assert (true["t_supervision"] @ recovered["t_supervision"]) > 0
+        assert torch.allclose(recovered["K0"], true["K0"]) and recovered["bootstrapped"]
+        assert recovered["F_directions"].abs().sum() > 0 and not true["F_directions"].any()
+        # the exact F gives the exact pose (cheirality picks the right one of four)
+        F_true = fundamental_from_pose(*(poses[index][k] for k in ("K0", "K1", "R_supervision", "t_supervision")))
+        R, t = recover_pose(F_true.numpy(), true["K0"].numpy(), true["K1"].numpy(),
+                            *(k / true["scale0"].numpy() for k in inliers[dataset.pairs[index]]))
+        assert rotation_error(true["R_supervision"], torch.from_numpy(R)) < 1e-3
+        assert translation_error(true["t_supervision"], torch.from_numpy(t)) < 1e-3
+    batch = torch.utils.data.default_collate([dataset[0], dataset[1]])
+    for key in trainer.FLOAT64_KEYS:
+        batch[key] = batch[key].float()
+    torch.manual_seed(0)
+    network = trainer.build_network(conf)[0].train()
+    no_autocast = torch.autocast("cpu", enabled=False)
+    plain, _ = trainer.training_loss(network, batch, {**conf["loss"], "segment": False, "band": "fixed"}, no_autocast)
+    narrowed, _ = trainer.training_loss(network, batch, conf["loss"], no_autocast)
+    assert torch.isfinite(narrowed) and narrowed.item() != pytest.approx(plain.item())
+    # F stored without inliers has no uncertainty; the segment needs the collection's intrinsics
+    bare = tmp_path / "bare.h5"
+    write_supervision(bare, {pair: (F, 0, 0, True, None) for pair, F in read_supervision(supervision).items()})
+    with pytest.raises(ConfigError, match=r"data\.train\[0\].*bare\.h5 stores none"):
+        trainer.build_datasets(trainer.load_config(_config(indoor_320, "unused", loss={"band": "propagated"}, data={
+            "train": [{**spec, "bootstrap": str(bare)}]})))
+    with pytest.raises(ConfigError, match=r"data\.train\[0\].*intrinsics.*missing"):
+        trainer.build_datasets(trainer.load_config(_config(indoor_320, "unused", loss={"segment": True}, data={
+            "train": [{**spec, "model": "missing"}]})))
 
 
 def test_config_errors_name_the_file_and_key(tmp_path):

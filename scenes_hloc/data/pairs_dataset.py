@@ -5,7 +5,13 @@ Each item (a dict, batched by the default collate):
 - ``image0``, ``image1``: [1, H, W] float in [0, 1] (grayscale network input);
 - ``mask0``, ``mask1``: [H, W] bool, False on padding;
 - ``F``: [3, 3] with x1ᵀ F x0 = 0 in input pixels (from the relative pose, or bootstrapped), unit norm;
-- ``K0``, ``K1`` [3, 3] and ``T_0to1`` [4, 4] (identity when the collection has no poses);
+- ``F_directions``: [7, 3, 3] a bootstrapped F's first-order uncertainty from its RANSAC inliers
+  (``geometry.fundamental_uncertainty``, in the scale of ``F``; zeros for pose / depth supervision and for
+  pairs stored without inliers); ``bootstrapped``: bool;
+- ``K0``, ``K1`` [3, 3] and ``T_0to1`` [4, 4] (identity when the collection has no poses; for bootstrap
+  supervision K0, K1 are the COLMAP model's intrinsics when one is given, T stays identity);
+- ``R_supervision`` [3, 3], ``t_supervision`` [3]: the relative pose behind F (noisy under ``pose_noise_deg``;
+  for bootstrap supervision with a model, recovered from E = K1ᵀ F K0 and the inliers, t unit; else I, 0);
 - ``depth0``, ``depth1``: [H, W] camera z-depth at input resolution (zeros without ``depth`` supervision);
 - ``epipolar``: bool, supervised by F (``pose`` / ``bootstrap``); ``has_depth``: bool (``depth``);
 - ``scale0``, ``scale1``: [2] original / input pixel size; ``names``: (name0, name1).
@@ -24,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..geometry import fundamental_from_pose
+from ..geometry import fundamental_from_pose, fundamental_uncertainty
 from ..io.colmap import posed_images, read_model
 from ..io.pairs import parse_pairs
 from ..matching import read_image
@@ -63,6 +69,16 @@ def perturb_pose(R, t, degrees, rng):
     return R_noisy, cv2.Rodrigues(perpendicular * math.radians(degrees))[0] @ t
 
 
+def recover_pose(F, K0, K1, kpts0, kpts1):
+    """The relative pose (R [3, 3], t [3] unit) behind F between cameras K0, K1 [3, 3]: E = K1ᵀ F K0 decomposed,
+    the one of its four (R, ±t) that puts most of the matches kpts0, kpts1 [M, 2] (pixels) in front of both
+    cameras (cheirality, OpenCV's recoverPose)."""
+    normalized = [(np.asarray(k, np.float64) - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]]
+                  for k, K in ((kpts0, K0), (kpts1, K1))]
+    _, R, t, _ = cv2.recoverPose(K1.T @ F @ K0, *normalized, np.eye(3))
+    return R, t[:, 0]
+
+
 class PairDataset(torch.utils.data.Dataset):
     def __init__(self, image_dir, pairs, supervision="pose", model=None, bootstrap=None, depth_root=None,
                  image_size=None, resize_max=None, pose_noise_deg=0.0, seed=0, grayscale=True):
@@ -78,7 +94,8 @@ class PairDataset(torch.utils.data.Dataset):
         self.grayscale = grayscale  # False: RGB images [3, H, W] (the sparse matchers' detectors)
         self.depth_root = Path(depth_root) if depth_root is not None else None
         self.images = None
-        if supervision in ("pose", "depth"):
+        self.pairs_without_inliers = []  # bootstrapped pairs whose F has no uncertainty (stored without inliers)
+        if supervision in ("pose", "depth") or (supervision == "bootstrap" and model is not None):
             if model is None:
                 raise ValueError(f"Supervision '{supervision}' needs the collection's COLMAP model.")
             self.images = posed_images(read_model(model), model)
@@ -88,20 +105,35 @@ class PairDataset(torch.utils.data.Dataset):
         if supervision == "depth" and self.depth_root is None:
             raise ValueError("Supervision 'depth' needs depth_root (the folder holding depth/).")
         if supervision == "bootstrap":
-            from ..io.supervision import read_supervision
-            if bootstrap is None:
-                raise ValueError("Supervision 'bootstrap' needs the supervision h5 of `scenes-hloc bootstrap`.")
-            fundamentals = read_supervision(bootstrap)
-            self.fundamentals = {}
-            for name0, name1 in self.pairs:
-                if (name0, name1) in fundamentals:
-                    self.fundamentals[(name0, name1)] = fundamentals[(name0, name1)]
-                elif (name1, name0) in fundamentals:
-                    self.fundamentals[(name0, name1)] = fundamentals[(name1, name0)].T
-            # pairs the bootstrap rejected carry no supervision
-            self.pairs = [p for p in self.pairs if p in self.fundamentals]
-            if not self.pairs:
-                raise ValueError(f"No pair of the list has accepted bootstrap supervision in {bootstrap}.")
+            self._read_bootstrap(bootstrap, model)
+
+    def _read_bootstrap(self, bootstrap, model):
+        """F of each accepted pair as (name0, name1) (pairs the bootstrap rejected carry no supervision), the
+        uncertainty of each one stored with its inliers, and with a model the pose recovered from it."""
+        from ..io.supervision import read_inliers, read_supervision
+        if bootstrap is None:
+            raise ValueError("Supervision 'bootstrap' needs the supervision h5 of `scenes-hloc bootstrap`.")
+        fundamentals, inliers = read_supervision(bootstrap), read_inliers(bootstrap)
+        self.fundamentals, self.uncertainties, self.recovered_poses = {}, {}, {}
+        for pair in self.pairs:
+            if pair in fundamentals:
+                F, matches = fundamentals[pair], inliers.get(pair)
+            elif pair[::-1] in fundamentals:
+                F, matches = fundamentals[pair[::-1]].T, inliers.get(pair[::-1])
+                if matches is not None:
+                    matches = matches[::-1]
+            else:
+                continue
+            self.fundamentals[pair] = F
+            if matches is not None and len(matches[0]) > 7:
+                self.uncertainties[pair] = fundamental_uncertainty(F, *matches)
+                if model is not None:
+                    self.recovered_poses[pair] = recover_pose(F, self.images[pair[0]]["K"], self.images[pair[1]]["K"],
+                                                              *matches)
+        self.pairs = [p for p in self.pairs if p in self.fundamentals]
+        if not self.pairs:
+            raise ValueError(f"No pair of the list has accepted bootstrap supervision in {bootstrap}.")
+        self.pairs_without_inliers = [p for p in self.pairs if p not in self.uncertainties]
 
     def __len__(self):
         return len(self.pairs)
@@ -141,10 +173,18 @@ class PairDataset(torch.utils.data.Dataset):
                 "scale0": torch.from_numpy(scale0), "scale1": torch.from_numpy(scale1), "names": (name0, name1)}
         K0 = K1 = np.eye(3)
         T = np.eye(4)
-        R_supervision, t_supervision = np.eye(3), np.zeros(3)  # the pose F is made from (none when bootstrapped)
+        R_supervision, t_supervision = np.eye(3), np.zeros(3)  # the pose behind F (none when bootstrapped alone)
+        F_directions = np.zeros((7, 3, 3))
         depth0, depth1 = np.zeros_like(image0[0]), np.zeros_like(image1[0])
         if self.supervision == "bootstrap":
             F = fundamental_to_input(self.fundamentals[(name0, name1)], scale0, scale1)
+            if (name0, name1) in self.uncertainties:
+                F_directions = np.stack([fundamental_to_input(D, scale0, scale1)
+                                         for D in self.uncertainties[(name0, name1)]])
+            if (name0, name1) in self.recovered_poses:
+                K0 = intrinsics_to_input(self.images[name0]["K"], scale0)
+                K1 = intrinsics_to_input(self.images[name1]["K"], scale1)
+                R_supervision, t_supervision = self.recovered_poses[(name0, name1)]
         else:
             info0, info1 = self.images[name0], self.images[name1]
             K0, K1 = intrinsics_to_input(info0["K"], scale0), intrinsics_to_input(info1["K"], scale1)
@@ -160,6 +200,8 @@ class PairDataset(torch.utils.data.Dataset):
         item.update({"K0": torch.from_numpy(K0), "K1": torch.from_numpy(K1), "T_0to1": torch.from_numpy(T),
                      "depth0": torch.from_numpy(depth0), "depth1": torch.from_numpy(depth1),
                      "F": torch.from_numpy(F / np.linalg.norm(F)),
+                     "F_directions": torch.from_numpy(F_directions / np.linalg.norm(F)),
+                     "bootstrapped": self.supervision == "bootstrap",
                      "R_supervision": torch.from_numpy(R_supervision), "t_supervision": torch.from_numpy(t_supervision),
                      "epipolar": self.supervision in ("pose", "bootstrap"), "has_depth": self.supervision == "depth"})
         return item

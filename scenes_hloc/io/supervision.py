@@ -1,8 +1,10 @@
 """The bootstrap supervision file: fundamental matrices per pair, estimated from a matcher's own matches.
 
 One group per pair key (``h5.names_to_pair``) with ``F`` [3, 3] float64 (x1ᵀ F x0 = 0 in original-image
-pixels, hloc convention) and attributes ``name0``, ``name1``, ``num_matches``, ``num_inliers``, ``accepted``.
-Rejected pairs are stored too (F all zeros), so a resumed run skips them.
+pixels, hloc convention), the RANSAC inliers ``inliers0``, ``inliers1`` [M, 2] float32 (original pixels; absent
+when F came from a pose, or in files of earlier versions) and attributes ``name0``, ``name1``,
+``num_matches``, ``num_inliers``, ``accepted``. Rejected pairs are stored too (F all zeros), so a resumed run
+skips them.
 """
 from pathlib import Path
 
@@ -25,6 +27,19 @@ def read_supervision(path, accepted_only=True):
     return supervision
 
 
+def read_inliers(path):
+    """{(name0, name1): (inliers0 [M, 2], inliers1 [M, 2])} of the accepted pairs that store their inliers."""
+    inliers = {}
+    with open_h5(path) as hfile:
+        for key0 in hfile:
+            for key1 in hfile[key0]:
+                group = hfile[key0][key1]
+                if group.attrs["accepted"] and "inliers0" in group:
+                    inliers[(group.attrs["name0"], group.attrs["name1"])] = (group["inliers0"][()],
+                                                                            group["inliers1"][()])
+    return inliers
+
+
 def stored_pair_keys(path):
     """The pair keys a supervision file holds (accepted or not); empty when it does not exist."""
     if not Path(path).exists():
@@ -35,14 +50,17 @@ def stored_pair_keys(path):
 
 def write_supervision(path, results):
     """Add (or replace) pairs in a supervision h5: results {(name0, name1): (F or None, num_matches, num_inliers,
-    accepted)}, emptied once written."""
+    accepted, inliers (inliers0 [M, 2], inliers1 [M, 2]) or None)}, emptied once written."""
     with write_h5(path) as hfile:
-        for (name0, name1), (F, num_matches, num_inliers, accepted) in results.items():
+        for (name0, name1), (F, num_matches, num_inliers, accepted, inliers) in results.items():
             key = names_to_pair(name0, name1)
             if key in hfile:
                 del hfile[key]
             group = hfile.create_group(key)
             group.create_dataset("F", data=np.zeros((3, 3)) if F is None else F.astype(np.float64))
+            if inliers is not None:
+                for side, points in zip("01", inliers):
+                    group.create_dataset(f"inliers{side}", data=np.asarray(points, np.float32).reshape(-1, 2))
             group.attrs.update({"name0": name0, "name1": name1, "num_matches": num_matches,
                                 "num_inliers": num_inliers, "accepted": accepted})
     results.clear()

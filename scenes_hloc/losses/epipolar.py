@@ -6,14 +6,16 @@ cell's top-left pixel, where LoFTR-family coarse matches sit and the fine window
 with w = the cell width in pixels (input height / coarse height). F maps image0 to image1
 (x1ᵀ F x0 = 0) in these input pixels; the network's image0 is the coarse (unrefined) side.
 
-Beyond the paper (its conclusion's future work; both off by default), when the supervising relative pose
-(R, t) and the intrinsics K0, K1 of the inputs are known (pose supervision):
-- the **segment**: the match of x0 lies on the part of its epipolar line swept by depths in front of both
+Beyond the paper (its conclusion's future work; both off by default):
+- the **segment**: with the relative pose (R, t) behind F and the intrinsics K0, K1 of the inputs (pose
+  supervision, or a bootstrapped F with the collection's intrinsics: its pose recovered from E = K1ᵀ F K0 and
+  the inliers), the match of x0 lies on the part of its epipolar line swept by depths in front of both
   cameras (and within ``depth_range``), from the epipole K1·t (depth → 0) towards the vanishing point
   K1·R·K0⁻¹·x0 (depth → ∞); candidate cells are those within θ·w/2 of that segment;
 - the **band**: the tolerance θ·w/2 widened per cell by ``band_k`` times the first-order standard deviation
-  of the point-to-line distance under the pose's uncertainty (``pose_sigma_deg``: the RMS angle of the
-  rotation error and of the translation-direction error, isotropic).
+  of the point-to-line distance under F's uncertainty: from the pose noise for pose supervision
+  (``pose_sigma_deg``: the RMS angle of the rotation error and of the translation-direction error,
+  isotropic), from the RANSAC inliers' residuals for a bootstrapped F (``geometry.fundamental_uncertainty``).
 """
 import math
 
@@ -33,9 +35,9 @@ defaults = {
     "fine_scale": 1.0,  # pixels: the transition of the robust fine losses
     "fine_within_reach": True,  # fine loss only on matches refinement can bring onto their line (False: paper)
     "lambda": 0.5,  # total = (1 - lambda) * coarse + lambda * fine
-    "segment": False,  # candidates near the positive-depth segment of the line only (needs pose supervision)
+    "segment": False,  # candidates near the positive-depth segment of the line only (needs the pose behind F)
     "depth_range": None,  # [near, far] in the model's units for the segment; None: (0, inf)
-    "band": "fixed",  # 'fixed' (θ·w/2) or 'propagated' (+ band_k·σ of the distance; needs pose supervision)
+    "band": "fixed",  # 'fixed' (θ·w/2) or 'propagated' (+ band_k·σ of the distance under F's uncertainty)
     "band_k": 1.0,
     "pose_sigma_deg": [1.0, 1.0],  # RMS rotation and translation-direction error of the supervising poses
 }
@@ -105,44 +107,79 @@ def rotate_about(axis_angle, vectors):
     return (axis_angle_to_rotation_matrix(axis_angle) @ vectors[..., None])[..., 0]
 
 
-def line_distance_std(K0, K1, R, t, points0, points1, pose_sigma, step=1e-4):
-    """First-order standard deviation [N, L, S] (pixels) of the distance of points1 [S, 2] to the epipolar lines of
-    points0 [L, 2] under isotropic pose noise: rotation errors of RMS angle pose_sigma[0] (radians) about any
-    axis (variance σ²/3 per axis), translation directions turned by RMS pose_sigma[1] about the two axes
-    perpendicular to t (σ²/2 each). The derivatives are central differences of ``step`` radians (float64)."""
+def unit_fundamental(K0, K1, R, t):
+    F = fundamental_from_pose(K0, K1, R, t)
+    return F / F.flatten(-2).norm(dim=-1)[..., None, None]
+
+
+def pose_fundamental_directions(K0, K1, R, t, pose_sigma, step=1e-4):
+    """The first-order uncertainty [N, 5, 3, 3] of the unit-norm F of a pose under isotropic pose noise (float64):
+    rotation errors of RMS angle pose_sigma[0] (radians) about any axis (variance σ²/3 per axis), translation
+    directions turned by RMS pose_sigma[1] about the two axes perpendicular to t (σ²/2 each); each a one-σ
+    perturbation of F by central differences of ``step`` radians. K0, K1, R: [N, 3, 3]; t: [N, 3]."""
     K0, K1, R, t = (x.double() for x in (K0, K1, R, t))
-    points0, points1 = points0.double(), points1.double()
     eye = torch.eye(3, dtype=torch.float64, device=R.device)
     unit_t = t / t.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     helper = torch.where((unit_t[:, :1].abs() < 0.9), eye[0], eye[1])
     a = torch.linalg.cross(unit_t, helper)
     a = a / a.norm(dim=-1, keepdim=True)
     b = torch.linalg.cross(unit_t, a)
-    perturbations = [(axis.expand_as(t), None, pose_sigma[0] ** 2 / 3) for axis in eye]
-    perturbations += [(None, axis, pose_sigma[1] ** 2 / 2) for axis in (a, b)]
-    variance = 0.0
-    for rotation_axis, translation_axis, axis_variance in perturbations:
-        distances = []
+    perturbations = [(axis.expand_as(t), None, pose_sigma[0] / math.sqrt(3)) for axis in eye]
+    perturbations += [(None, axis, pose_sigma[1] / math.sqrt(2)) for axis in (a, b)]
+    directions = []
+    for rotation_axis, translation_axis, axis_sigma in perturbations:
+        ends = []
         for sign in (1, -1):
             R_k, t_k = R, t
             if rotation_axis is not None:
                 R_k = axis_angle_to_rotation_matrix(sign * step * rotation_axis) @ R
             else:
                 t_k = rotate_about(sign * step * translation_axis, t)
-            distances.append(signed_line_distance(fundamental_from_pose(K0, K1, R_k, t_k), points0, points1)[0])
-        variance = variance + axis_variance * ((distances[0] - distances[1]) / (2 * step)) ** 2
+            ends.append(unit_fundamental(K0, K1, R_k, t_k))
+        directions.append(axis_sigma * (ends[0] - ends[1]) / (2 * step))
+    return torch.stack(directions, 1)
+
+
+def line_distance_std(F, directions, points0, points1):
+    """First-order standard deviation [N, L, S] (pixels, float64) of the signed distance of points1 [S, 2] to the
+    epipolar lines F·points0 of points0 [L, 2], for F [N, 3, 3] with independent one-σ perturbations
+    ``directions`` [N, K, 3, 3] (in F's scale: ``pose_fundamental_directions``, or
+    ``geometry.fundamental_uncertainty`` of a bootstrapped F). With l = F·x0, d = x1·l / |l_xy| and for each
+    direction D, δl = D·x0: δd = x1·δl / |l_xy| − d · (l_xy·δl_xy) / |l_xy|²."""
+    F, directions = F.double(), directions.double()
+    homogeneous0 = torch.cat([points0, torch.ones_like(points0[:, :1])], -1).double()
+    homogeneous1 = torch.cat([points1, torch.ones_like(points1[:, :1])], -1).double()
+    lines = homogeneous0 @ F.transpose(-1, -2)  # [N, L, 3]
+    norm = lines[..., :2].norm(dim=-1).clamp(min=1e-12)[..., None]  # [N, L, 1]
+    distance = lines @ homogeneous1.T / norm  # [N, L, S]
+    variance = torch.zeros_like(distance)
+    for k in range(directions.shape[1]):  # one direction at a time: [N, L, S] temporaries only
+        delta = homogeneous0 @ directions[:, k].transpose(-1, -2)  # [N, L, 3]
+        along = (lines[..., :2] * delta[..., :2]).sum(-1, keepdim=True) / norm ** 2  # [N, L, 1]
+        variance += (delta @ homogeneous1.T / norm - distance * along) ** 2
     return variance.sqrt()
 
 
-def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, theta=defaults["theta"], mask1=None, pose=None,
-                       conf=None):
+def band_directions(pose, bootstrapped, F_directions, pose_sigma_deg):
+    """The uncertainty [N, K, 3, 3] of each sample's unit-norm F for ``band: propagated``: F_directions [N, K, 3, 3]
+    (the dataset's, from a bootstrapped F's RANSAC inliers) where ``bootstrapped`` [N] is True, the pose noise
+    ``pose_sigma_deg`` (rotation, translation direction; degrees) of ``pose`` = (K0, K1, R, t) elsewhere."""
+    sigma = [math.radians(x) for x in pose_sigma_deg]
+    from_pose = pose_fundamental_directions(*pose, sigma).to(F_directions.dtype)
+    padding = F_directions.shape[1] - from_pose.shape[1]
+    from_pose = torch.cat([from_pose, from_pose.new_zeros(len(from_pose), padding, 3, 3)], 1)
+    return torch.where(bootstrapped.bool()[:, None, None, None], F_directions, from_pose)
+
+
+def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, mask1=None, pose=None, F_directions=None, conf=None):
     """Which image1 cells each image0 cell's epipolar line passes through.
 
     F: [N, 3, 3]; hw*_c: coarse grid sizes; cell_size*: (w_x, w_y) pixels per cell; mask1: [N, S]
     valid (non-padded) image1 cells. A cell is on the line when its grid point lies within
-    theta·w/2 of it (w = the larger cell side). With ``pose`` = (K0, K1, R, t) ([N, 3, 3], [N, 3, 3],
-    [N, 3, 3], [N, 3]: the pose F was made from, in input pixels), the loss ``conf``'s ``segment`` measures
-    the distance to the segment instead, and ``band: propagated`` widens the tolerance (module docstring).
+    theta·w/2 of it (w = the larger cell side; theta from the loss ``conf``). The conf's ``segment`` measures
+    the distance to the segment instead, from ``pose`` = (K0, K1, R, t) ([N, 3, 3], [N, 3, 3], [N, 3, 3],
+    [N, 3]: the relative pose behind F, in input pixels); ``band: propagated`` widens the tolerance by
+    ``band_k`` standard deviations of the distance under ``F_directions`` [N, K, 3, 3] (``line_distance_std``).
     Returns [N, L, S] bool.
     """
     conf = {**defaults, **(conf or {})}
@@ -150,18 +187,20 @@ def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, theta=defaults["
     points1 = grid_points(hw1_c, cell_size1, F.device, F.dtype)
     signed, lines = signed_line_distance(F, points0, points1)
     distance = signed.abs()
-    tolerance = theta * max(cell_size1) / 2
-    if (conf["segment"] or conf["band"] == "propagated") and pose is None:
-        raise ValueError("loss.segment and loss.band 'propagated' need the supervising pose (pose supervision).")
+    tolerance = conf["theta"] * max(cell_size1) / 2
     if conf["segment"]:
+        if pose is None:
+            raise ValueError("loss.segment needs the relative pose behind F (pose supervision, or bootstrapped F "
+                             "with the collection's intrinsics).")
         tau_min, tau_max = segment_extent(lines.double(), points0.double(), *(x.double() for x in pose),
                                           conf["depth_range"])
         tau1 = line_direction(lines).double() @ points1.double().T  # [N, L, S]
         excess = (tau_min[..., None] - tau1).clamp(min=0) + (tau1 - tau_max[..., None]).clamp(min=0)
         distance = torch.hypot(distance.double(), excess).to(F.dtype)
     if conf["band"] == "propagated":
-        sigma = [math.radians(x) for x in conf["pose_sigma_deg"]]
-        tolerance = tolerance + conf["band_k"] * line_distance_std(*pose, points0, points1, sigma).to(F.dtype)
+        if F_directions is None:
+            raise ValueError("loss.band 'propagated' needs the uncertainty of F (F_directions).")
+        tolerance = tolerance + conf["band_k"] * line_distance_std(F, F_directions, points0, points1).to(F.dtype)
     on_line = distance <= tolerance
     if mask1 is not None:
         on_line = on_line & mask1[:, None, :].bool()

@@ -127,7 +127,7 @@ def pose_supervision(model, pairs, output):
             T = relative_transform(images[name0], images[name1])
             F = fundamental_from_pose(*(torch.from_numpy(x) for x in (images[name0]["K"], images[name1]["K"],
                                                                        T[:3, :3], T[:3, 3]))).numpy()
-            results[(name0, name1)] = (F / np.linalg.norm(F), 0, 0, True)
+            results[(name0, name1)] = (F / np.linalg.norm(F), 0, 0, True, None)
     with atomic_write(output) as tmp:
         write_supervision(tmp, results)
     return output

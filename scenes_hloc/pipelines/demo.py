@@ -346,7 +346,11 @@ def seeds_table(summary):
 
 
 def settings_label(overrides):
-    return "_".join(f"{k}-{v}" for k, v in sorted(overrides.items())) or "defaults"
+    """'key-value' per override joined by '_' (a nested one as 'section.key-value'); 'defaults' for none."""
+    flat = {}
+    for key, value in overrides.items():
+        flat.update({f"{key}.{k}": v for k, v in value.items()} if isinstance(value, dict) else {key: value})
+    return "_".join(f"{k}-{v}" for k, v in sorted(flat.items())) or "defaults"
 
 
 def seed_folder(output, overrides, seed):

@@ -2,9 +2,9 @@
 
 For every pair of an unposed collection, the base matcher's matches go through OpenCV's F
 RANSAC; a pair is accepted as supervision with at least ``min_matches`` matches and
-``min_inliers`` inliers (paper: 100 and 20). The supervision h5 (format: ``io.supervision``) stores
-rejected pairs too, so a resumed run skips them. Under torchrun each rank matches its share of the
-pairs into its own shard file; rank 0 merges the shards.
+``min_inliers`` inliers (paper: 100 and 20). The supervision h5 (format: ``io.supervision``) stores the
+accepted pairs' inliers, and rejected pairs too, so a resumed run skips them. Under torchrun each rank
+matches its share of the pairs into its own shard file; rank 0 merges the shards.
 """
 import contextlib
 from pathlib import Path
@@ -30,17 +30,18 @@ confs = {
 
 
 def estimate_fundamental(kpts0, kpts1, threshold=0.5, confidence=0.99999):
-    """(F [3, 3] or None, inlier count) from matches [M, 2] with OpenCV's RANSAC."""
+    """(F [3, 3] or None, inlier mask [M] bool) from matches [M, 2] with OpenCV's RANSAC."""
+    none = np.zeros(len(kpts0), bool)
     if len(kpts0) < 8:
-        return None, 0
+        return None, none
     try:
         F, mask = cv2.findFundamentalMat(np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64),
                                          cv2.FM_RANSAC, threshold, confidence)
     except cv2.error:  # degenerate matches: no estimate, the pair is rejected
-        return None, 0
+        return None, none
     if F is None or F.shape != (3, 3):
-        return None, 0
-    return F, int(mask.sum())
+        return None, none
+    return F, mask.ravel() > 0
 
 
 def main(conf, matcher_conf, image_dir, pairs, output, weights=None, device=None):
@@ -77,10 +78,12 @@ def _bootstrap(conf, matcher_conf, image_dir, pairs, output, weights, rank, worl
         kpts0, kpts1, _ = match_image_pair(model, read_image(Path(image_dir) / name0, grayscale),
                                            read_image(Path(image_dir) / name1, grayscale),
                                            matcher_conf["preprocessing"])
-        F, num_inliers = estimate_fundamental(kpts0, kpts1, conf["ransac_threshold"], conf["ransac_confidence"])
+        F, inliers = estimate_fundamental(kpts0, kpts1, conf["ransac_threshold"], conf["ransac_confidence"])
+        num_inliers = int(inliers.sum())
         ok = F is not None and len(kpts0) >= conf["min_matches"] and num_inliers >= conf["min_inliers"]
         accepted += ok
-        results[(name0, name1)] = (F, len(kpts0), num_inliers, ok)
+        # the inliers give the accepted F's uncertainty and recovered pose (loss.band, loss.segment)
+        results[(name0, name1)] = (F, len(kpts0), num_inliers, ok, (kpts0[inliers], kpts1[inliers]) if ok else None)
         if len(results) >= conf["flush_every"]:
             write_supervision(shard, results)
     if results:

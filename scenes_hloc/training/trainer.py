@@ -85,6 +85,7 @@ DATASET_DEFAULTS = {
     "max_pairs": None,
 }
 UPDATES = ("weights", "batchnorm")
+FLOAT64_KEYS = ("F", "F_directions", "K0", "K1", "T_0to1", "R_supervision", "t_supervision")  # used in float32
 EVAL_DEFAULTS = {"collection": None, "render": None, "images": "images", "model": "sparse", "pairs": "pairs-test.txt",
                  "max_pairs": 50, "epi_threshold": 5e-4,
                  # 'pose': relative-pose benchmark on the model's poses; 'bootstrap': agreement with the F's of
@@ -139,7 +140,7 @@ def check_values(conf, source):
     number(loss["lambda"], "loss.lambda", minimum=0, maximum=1)
     number(loss["theta"], "loss.theta", above=0)
     number(loss["fine_scale"], "loss.fine_scale", above=0)
-    check_segment_and_band(loss, data["train"], source)
+    check_segment_and_band(loss, source)
     check_sparse(conf, source)
     if data["image_size"] is not None:
         if not isinstance(data["image_size"], list) or len(data["image_size"]) != 2:
@@ -176,8 +177,8 @@ def check_sparse(conf, source):
                                     f"model.conf '{conf['model']['conf']}' has none to train (its detector is frozen).")
 
 
-def check_segment_and_band(loss, datasets, source):
-    """The segment and the propagated band need the supervising pose: bootstrapped F alone has none."""
+def check_segment_and_band(loss, source):
+    """The options of the segment and the propagated band (what they need of the data: ``build_datasets``)."""
     config_io.check_number(loss["band_k"], "loss.band_k", source, minimum=0)
     sigma = loss["pose_sigma_deg"]
     if not isinstance(sigma, list) or len(sigma) != 2:
@@ -192,13 +193,6 @@ def check_segment_and_band(loss, datasets, source):
                 or not 0 <= depth_range[0] < depth_range[1]):
             raise config_io.ConfigError(f"{source}: 'loss.depth_range' must be [near, far] with 0 <= near < far "
                                         f"(far may be .inf), got {depth_range!r}.")
-    if not (loss["segment"] or loss["band"] == "propagated"):
-        return
-    for index, spec in enumerate(datasets):
-        if spec["supervision"] == "bootstrap":
-            raise config_io.ConfigError(
-                f"{source}: 'loss.segment' and 'loss.band: propagated' need the supervising pose, and "
-                f"data.train[{index}] is bootstrap-supervised (F only); use them with pose supervision.")
 
 
 def check_evaluation(spec, keep_best, source):
@@ -245,19 +239,34 @@ def _path(collection, value):
 
 
 def build_datasets(conf, bootstrap_files=None):
-    """One PairDataset per configured training dataset (bootstrap files may be overridden)."""
+    """One PairDataset per configured training dataset (bootstrap files may be overridden). A bootstrap dataset
+    reads its collection's intrinsics only for ``loss.segment`` (the pose recovered from F), and needs the
+    inliers of every pair for ``loss.band: propagated``."""
     size = {"image_size": conf["data"]["image_size"] if conf["data"]["resize_max"] is None else None,
             "resize_max": conf["data"]["resize_max"]}
+    loss = conf["loss"]
     datasets = []
     for index, spec in enumerate(conf["data"]["train"]):
         root = Path(spec["collection"])
         pairs = parse_pairs(root / spec["pairs"])[:spec["max_pairs"]]
         supervision_file = (bootstrap_files or {}).get(index) or _path(root, spec["bootstrap"])
+        bootstrapped = spec["supervision"] == "bootstrap"
+        model = root / spec["model"]
+        if bootstrapped and loss["segment"] and not model.is_dir():
+            raise config_io.ConfigError(
+                f"data.train[{index}]: 'loss.segment' with bootstrap supervision recovers the pose behind F with the "
+                f"collection's intrinsics, and its COLMAP model {model} does not exist.")
         datasets.append(PairDataset(root / spec["images"], pairs, spec["supervision"],
-                                    model=root / spec["model"] if spec["supervision"] != "bootstrap" else None,
+                                    model=model if not bootstrapped or loss["segment"] else None,
                                     bootstrap=supervision_file, depth_root=root,
                                     pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"],
                                     grayscale=not is_sparse_trainable(conf["model"]["conf"]), **size))
+        missing = datasets[-1].pairs_without_inliers
+        if loss["band"] == "propagated" and missing:
+            raise config_io.ConfigError(
+                f"data.train[{index}]: 'loss.band: propagated' takes a bootstrapped F's uncertainty from its RANSAC "
+                f"inliers, and {supervision_file} stores none for {len(missing)} pairs (e.g. {missing[0]}); "
+                "rerun the bootstrap into a new file.")
     return datasets
 
 
@@ -392,7 +401,11 @@ def training_loss(network, batch, loss_conf, autocast):
         Fm = batch["F"].to(data["conf_matrix"].dtype)
         mask1 = data["mask1"].flatten(1) if "mask1" in data else None
         pose = tuple(batch[k].to(Fm.dtype) for k in ("K0", "K1", "R_supervision", "t_supervision"))
-        on_line = epipolar.epipolar_cell_mask(Fm, hw_c, hw_c, cell, cell, loss_conf["theta"], mask1, pose, loss_conf)
+        directions = None
+        if loss_conf["band"] == "propagated":
+            directions = epipolar.band_directions(pose, batch["bootstrapped"], batch["F_directions"],
+                                                  loss_conf["pose_sigma_deg"])
+        on_line = epipolar.epipolar_cell_mask(Fm, hw_c, hw_c, cell, cell, mask1, pose, directions, loss_conf)
         if "mask0" in data:
             on_line &= data["mask0"].flatten(1)[:, :, None]
         target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
@@ -635,7 +648,7 @@ def _train(conf, output, resume, rank, world_size, device):
         tic = time.perf_counter()
         for batch in progress:
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-            for key in ("F", "K0", "K1", "T_0to1", "R_supervision", "t_supervision"):
+            for key in FLOAT64_KEYS:
                 batch[key] = batch[key].float()
             if statistics_only:
                 record = batchnorm_step(network, batch, autocast, world_size)
