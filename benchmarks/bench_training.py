@@ -22,7 +22,7 @@ import torch
 
 from scenes_hloc.data.pairs_dataset import PairDataset
 from scenes_hloc.io.colmap import write_posed_model
-from scenes_hloc.models import get_conf
+from scenes_hloc.models import get_conf, is_sparse_trainable
 from scenes_hloc.models.wrapper import autocast, bf16_is_native
 from scenes_hloc.training import trainer
 
@@ -46,13 +46,14 @@ def write_pair(folder):
 
 
 def step_times(conf_name, size, precision, batch_size, steps, collection, pairs, profile=False):
-    """(SCENES step median s, BatchNorm-only step median s) on the CPU."""
+    """(SCENES step median s, BatchNorm-only step median s or None for a sparse matcher) on the CPU."""
     weights = get_conf(conf_name)["model"].get("weights")
     conf = trainer.load_config({"model": {"conf": conf_name, "weights": str(weights) if weights else None},
                                 "data": {"image_size": list(size), "train": [{"collection": str(collection)}]}})
     network = trainer.build_network(conf)[0].train()
+    sparse = is_sparse_trainable(conf_name)  # RGB inputs, and no BatchNorm statistics to re-estimate
     dataset = PairDataset(collection / "images", pairs * batch_size, "pose", model=collection / "sparse",
-                          image_size=list(size))
+                          image_size=list(size), grayscale=not sparse)
     batch = torch.utils.data.default_collate([dataset[i] for i in range(batch_size)])
     for key in trainer.FLOAT64_KEYS:
         batch[key] = batch[key].float()
@@ -69,7 +70,7 @@ def step_times(conf_name, size, precision, batch_size, steps, collection, pairs,
         trainer.batchnorm_step(network, batch, context, 1)
 
     medians = []
-    for step in (scenes_step, batchnorm_step):
+    for step in (scenes_step,) if sparse else (scenes_step, batchnorm_step):
         step()  # warm-up
         times = []
         for _ in range(steps):
@@ -81,7 +82,7 @@ def step_times(conf_name, size, precision, batch_size, steps, collection, pairs,
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             scenes_step()
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
-    return medians
+    return medians if not sparse else medians + [None]
 
 
 def main():
@@ -109,7 +110,8 @@ def main():
                 for precision in precisions:
                     scenes, batchnorm = step_times(conf_name, (width, height), precision, args.batch_size,
                                                    args.steps, collection, pairs, args.profile)
-                    print(f"| {conf_name} | {size} | {precision} | {scenes:.2f} | {batchnorm:.2f} |", flush=True)
+                    batchnorm = "n/a" if batchnorm is None else f"{batchnorm:.2f}"
+                    print(f"| {conf_name} | {size} | {precision} | {scenes:.2f} | {batchnorm} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -54,6 +54,18 @@ def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
         demo.main(tmp_path, rows=("base", "nope"), overrides=SMALL)
 
 
+def test_demo_lightglue_rows_fine_tune_the_sparse_matcher(tmp_path):
+    rows = ("base", "lightglue", "lightglue_pose", "lightglue_bootstrap")
+    results = demo.main(tmp_path, rows=rows, overrides={**SMALL, "report": False})
+    assert list(results["rows"]) == list(rows)
+    assert set(results["gains"]) == {"lightglue_pose", "lightglue_bootstrap"}
+    assert set(results["gains"]["lightglue_pose"]) == {"lightglue", "base"}
+    for row in rows[2:]:  # LightGlue's own checkpoints, scored through the aliked+lightglue conf
+        assert (tmp_path / "runs" / row / "model.pt").exists()
+        assert json.loads((tmp_path / "eval" / f"{row}.json").read_text())["n_pairs"] == 6
+    assert (tmp_path / "bootstrap-lightglue.h5").exists() and not (tmp_path / "bootstrap.h5").exists()
+
+
 def test_over_seeds_gives_mean_and_sample_spread_of_rows_and_gains():
     runs = [{"conf": {"seed": seed}, "rows": {"base": dict.fromkeys(demo.GAIN_KEYS, 10.0),
                                               "scenes_pose": dict.fromkeys(demo.GAIN_KEYS, value)}}

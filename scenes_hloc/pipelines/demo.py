@@ -14,9 +14,11 @@
 8. the hloc-format pipeline with the fine-tuned model: dense matching + pycolmap reconstruction.
 
 Optional rows: ``scenes_pose_eval_size`` (pose fine-tuning at the size the rows are matched at) with its own
-control ``bn_adapt_eval_size`` (BatchNorm-only at that size), and
+control ``bn_adapt_eval_size`` (BatchNorm-only at that size),
 ``scenes_pose_<ablation>`` (``ABLATIONS``: the paper's ablations, and the segment constraint and the
-propagated band beyond it). Settings are chosen with
+propagated band beyond it), and the sparse matcher ``aliked+lightglue`` as shipped (``lightglue``) and
+fine-tuned with SCENES from poses (``lightglue_pose``) or from F bootstrapped by its own matches
+(``lightglue_bootstrap``), at the renders' size (its detector is not upsampled). Settings are chosen with
 ``split: val`` (the validation trajectory), never on the test pairs. The peer baselines are left out to keep
 the time; ``benchmarks/bench_matchers.py`` scores them on the same test pairs.
 """
@@ -87,7 +89,9 @@ ABLATIONS = {  # variants of pose-supervised SCENES, row scenes_pose_<name>: the
                                "loss": {"segment": True, "band": "propagated", "pose_sigma_deg": [2.0, 2.0]}},
 }
 EVAL_SIZE_ROWS = ("bn_adapt_eval_size", "scenes_pose_eval_size")
-OPTIONAL_ROWS = (*EVAL_SIZE_ROWS, *(f"scenes_pose_{name}" for name in ABLATIONS))
+SPARSE = "aliked+lightglue"  # the sparse matcher of the LightGlue rows (beyond the paper)
+SPARSE_ROWS = ("lightglue", "lightglue_pose", "lightglue_bootstrap")  # as shipped; pose / bootstrapped SCENES
+OPTIONAL_ROWS = (*EVAL_SIZE_ROWS, *(f"scenes_pose_{name}" for name in ABLATIONS), *SPARSE_ROWS)
 
 
 def render(name, output, settings, **overrides):
@@ -103,11 +107,14 @@ def render_new_domain(output, settings):
                   val_fraction=settings["val_fraction"])
 
 
-def finetune_config(settings, output, datasets, loss=None, optim=None, image_size=None):
+def finetune_config(settings, output, datasets, loss=None, optim=None, image_size=None, sparse=False):
+    """The trainer config of a fine-tuned row: the shipped base, or with ``sparse`` LightGlue on its bundled
+    weights."""
+    model = ({"conf": SPARSE, "weights": None} if sparse else
+             {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt")})
     return {
         "seed": settings["seed"], "output": str(output),
-        "model": {"conf": "scenes_base", "weights": str(PACKAGED_WEIGHTS / "scenes_base.pt"),
-                  "train_pad_num_gt_min": 100},
+        "model": {**model, "train_pad_num_gt_min": 100},
         "data": {"image_size": image_size or settings["image_size"], "train": datasets},
         "loss": {**settings["loss"], **(loss or {})},
         "optim": {"lr": settings["lr"], "weight_decay": 0.01, "batch_size": settings["batch_size"],
@@ -120,6 +127,11 @@ def finetune_config(settings, output, datasets, loss=None, optim=None, image_siz
 def learned_conf(weights, settings=None):
     """The shipped base's matcher conf with other weights, in the demo's fast mode."""
     return get_conf("scenes_base", weights=str(weights), **(settings or conf)["matcher"])
+
+
+def sparse_conf(weights=None):
+    """The sparse matcher's conf (its bundled weights, or fine-tuned ones)."""
+    return get_conf(SPARSE, **({"weights": str(weights)} if weights is not None else {}))
 
 
 def pictures(output, drone, pair, weights, settings):
@@ -161,14 +173,17 @@ def reconstruct(output, drone, pairs, weights, settings):
 
 def gains(rows):
     """{row: {reference: {key: row - reference}}}: the fine-tuned rows over the base and over bn_adapt (the
-    eval-size row also over its own control, bn_adapt_eval_size), the BatchNorm-only rows over the base
-    (references absent from ``rows`` are left out)."""
+    eval-size row also over its own control, bn_adapt_eval_size), the BatchNorm-only rows over the base, the
+    fine-tuned LightGlue rows over LightGlue as shipped and over the base (references absent from ``rows`` are
+    left out)."""
     table = {}
     for row, values in rows.items():
         if row.startswith("scenes"):
             references = [r for r in REFERENCES if r in rows]
             if row == "scenes_pose_eval_size" and "bn_adapt_eval_size" in rows:
                 references.append("bn_adapt_eval_size")
+        elif row in SPARSE_ROWS[1:]:
+            references = [r for r in ("lightglue", "base") if r in rows]
         else:
             references = ["base"] if row.startswith("bn_adapt") and "base" in rows else []
         if references:
@@ -234,8 +249,9 @@ def main(output=None, rows=ROWS, overrides=None):
         if scores.exists():  # written after its row was complete; the folder's settings are fixed, so is the row
             results = json.loads(scores.read_text())
         else:
-            results = evaluate(drone / "images", drone / "sparse", eval_pairs,
-                               conf=learned_conf(weights, settings) if weights is not None else "sift",
+            matcher = ("sift" if name == "sift" else sparse_conf(weights) if name in SPARSE_ROWS
+                       else learned_conf(weights, settings))
+            results = evaluate(drone / "images", drone / "sparse", eval_pairs, conf=matcher,
                                epi_threshold=EPI_THRESHOLD, output=scores)
             lap(f"{name} evaluated")
         return {k: results[k] for k in SUMMARY_KEYS}
@@ -247,16 +263,20 @@ def main(output=None, rows=ROWS, overrides=None):
 
     pose_data = {"collection": str(drone), "supervision": "pose"}
 
-    def bootstrapped():
+    def bootstrapped(row="scenes_bootstrap"):
+        """F of evenly spaced train pairs from the row's own base matcher's matches, then fine-tuning."""
+        sparse = row in SPARSE_ROWS
         pairs = output / "pairs-bootstrap.txt"
         train_pairs = parse_pairs(drone / "pairs-train.txt")  # in trajectory order: take them evenly spaced
         spacing = max(1, len(train_pairs) // settings["bootstrap_pairs"])
         write_pairs(pairs, train_pairs[::spacing][:settings["bootstrap_pairs"]])
-        supervision = bootstrap.main(settings["bootstrap"], learned_conf(base_weights, settings),
-                                     drone / "images", pairs, output / "bootstrap.h5")
-        lap("bootstrap supervision")
-        return finetune("scenes_bootstrap", [{"collection": str(drone), "supervision": "bootstrap",
-                                              "pairs": str(pairs.resolve()), "bootstrap": str(supervision.resolve())}])
+        supervision = bootstrap.main(settings["bootstrap"],
+                                     sparse_conf() if sparse else learned_conf(base_weights, settings),
+                                     drone / "images", pairs, output / ("bootstrap-lightglue.h5" if sparse else
+                                                                        "bootstrap.h5"))
+        lap(f"{row} supervision")
+        return finetune(row, [{"collection": str(drone), "supervision": "bootstrap", "pairs": str(pairs.resolve()),
+                               "bootstrap": str(supervision.resolve())}], sparse=sparse)
 
     def source_control():
         indoor = render("synth_indoor", output / "data" / "indoor", settings)
@@ -278,6 +298,9 @@ def main(output=None, rows=ROWS, overrides=None):
         "scenes_pose_eval_size": lambda: finetune("scenes_pose_eval_size", [pose_data],
                                                   image_size=settings["eval_size"]),
         **{f"scenes_pose_{name}": (lambda name=name: ablation(name)) for name in ABLATIONS},
+        "lightglue": lambda: None,  # its bundled weights
+        "lightglue_pose": lambda: finetune("lightglue_pose", [pose_data], sparse=True),
+        "lightglue_bootstrap": lambda: bootstrapped("lightglue_bootstrap"),
     }
     def finished(row):
         """The final weights of a fine-tuned row already scored in this folder (None if it is not), so that a
@@ -290,7 +313,7 @@ def main(output=None, rows=ROWS, overrides=None):
         if row == "sift":
             results[row] = run_eval("sift")
             continue
-        weights[row] = (row != "base" and finished(row)) or weights_of[row]()
+        weights[row] = (row not in ("base", "lightglue") and finished(row)) or weights_of[row]()
         results[row] = run_eval(row, weights[row])
 
     row_gains = gains(results)
