@@ -241,7 +241,7 @@ def _path(collection, value):
 def build_datasets(conf, bootstrap_files=None):
     """One PairDataset per configured training dataset (bootstrap files may be overridden). A bootstrap dataset
     reads its collection's intrinsics only for ``loss.segment`` (the pose recovered from F), and needs the
-    inliers of every pair for ``loss.band: propagated``."""
+    inliers of every pair for it and for ``loss.band: propagated``."""
     size = {"image_size": conf["data"]["image_size"] if conf["data"]["resize_max"] is None else None,
             "resize_max": conf["data"]["resize_max"]}
     loss = conf["loss"]
@@ -262,11 +262,11 @@ def build_datasets(conf, bootstrap_files=None):
                                     pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"],
                                     grayscale=not is_sparse_trainable(conf["model"]["conf"]), **size))
         missing = datasets[-1].pairs_without_inliers
-        if loss["band"] == "propagated" and missing:
+        if (loss["band"] == "propagated" or loss["segment"]) and missing:
             raise config_io.ConfigError(
-                f"data.train[{index}]: 'loss.band: propagated' takes a bootstrapped F's uncertainty from its RANSAC "
-                f"inliers, and {supervision_file} stores none for {len(missing)} pairs (e.g. {missing[0]}); "
-                "rerun the bootstrap into a new file.")
+                f"data.train[{index}]: 'loss.band: propagated' and 'loss.segment' take a bootstrapped F's "
+                f"uncertainty and pose from its RANSAC inliers (more than 7), and {supervision_file} stores none for "
+                f"{len(missing)} pairs (e.g. {missing[0]}); rerun the bootstrap into a new file.")
     return datasets
 
 
