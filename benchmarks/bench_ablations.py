@@ -1,7 +1,7 @@
 """The paper's ablations (its Table 3) in miniature: pose-supervised SCENES on the demo's new domain with
 one change each, over seeds, beside the paper's findings.
 
-    python benchmarks/bench_ablations.py --seeds 3 [--split test|val] [--output outputs/bench_ablations]
+    python benchmarks/bench_ablations.py --seeds 3 [--split test|val] [--lr LR] [--output outputs/bench_ablations]
 
 Rows: the base, the BatchNorm-only control, SCENES as the demo runs it, and λ = 0 (no fine loss), λ = 1
 (no coarse loss), θ = 1 and θ = 3√2 (on-line radius), no argmax (the whole line is the target), poses
@@ -28,10 +28,12 @@ def main():
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--split", choices=["test", "val"], default="test")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_ablations"))
+    parser.add_argument("--lr", type=float, help="default: the demo's")
     args = parser.parse_args()
     rows = ("base", "bn_adapt", "scenes_pose", *FINDINGS)
-    _, summary = demo.run_seeds(args.output, args.seeds, rows, {"split": args.split})
-    print(f"ablations on the {args.split} split, {demo.conf['test_pairs']} pairs per seed")
+    overrides = {"split": args.split, **({"lr": args.lr} if args.lr is not None else {})}
+    _, summary = demo.run_seeds(args.output, args.seeds, rows, overrides)
+    print(f"ablations on the {args.split} split, {demo.conf['test_pairs']} pairs per seed, {overrides}")
     print(demo.seeds_table(summary))
     print("\n| variant | AUC@10 gain over base | paper |\n|---|---|---|")
     for row, finding in FINDINGS.items():

@@ -1,6 +1,6 @@
 """Beyond the paper, in miniature: the epipolar segment and the propagated band against the plain loss.
 
-    python benchmarks/bench_segment_band.py --seeds 3 [--split test|val] [--output outputs/bench_demo]
+    python benchmarks/bench_segment_band.py --seeds 3 [--split test|val] [--lr LR] [--output outputs/bench_demo]
         [--diagnostic-pairs 40]
 
 Rows (pose-supervised SCENES on the demo's new domain, as ``bench_ablations.py`` runs them, and sharing its
@@ -88,9 +88,11 @@ def main():
     parser.add_argument("--split", choices=["test", "val"], default="test")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_demo"))
     parser.add_argument("--diagnostic-pairs", type=int, default=40)
+    parser.add_argument("--lr", type=float, help="of the training rows; default: the demo's")
     args = parser.parse_args()
-    settings = {**demo.conf, "split": args.split}
-    drone = demo.render_new_domain(demo.seed_folder(args.output, {"split": args.split}, settings["seed"]), settings)
+    overrides = {"split": args.split, **({"lr": args.lr} if args.lr is not None else {})}
+    settings = {**demo.conf, **overrides}
+    drone = demo.render_new_domain(demo.seed_folder(args.output, overrides, settings["seed"]), settings)
     print(f"pseudo ground truth of the base model on {args.diagnostic_pairs} train pairs (seed {settings['seed']}), "
           "against the depth-warped true cell\n\n| poses | option | candidate cells / source cell | true cell a "
           "candidate (%) | target > 1 cell off or none (%) |\n|---|---|---|---|---|")
@@ -103,8 +105,8 @@ def main():
         for name, (candidates, covered, wrong) in pseudo_ground_truth_errors(drone, pairs, OPTIONS, **source).items():
             print(f"| {label} | {name} | {candidates:.1f} | {covered:.1f} | {wrong:.1f} |")
 
-    _, summary = demo.run_seeds(args.output, args.seeds, ("base", "bn_adapt", *ROWS), {"split": args.split})
-    print(f"\nsegment and band on the {args.split} split, {demo.conf['test_pairs']} pairs per seed")
+    _, summary = demo.run_seeds(args.output, args.seeds, ("base", "bn_adapt", *ROWS), overrides)
+    print(f"\nsegment and band on the {args.split} split, {demo.conf['test_pairs']} pairs per seed, {overrides}")
     print(demo.seeds_table(summary))
     means = {row: summary["rows"][row]["auc@10"][0] for row in ROWS}
     cost = means["scenes_pose"] - means["scenes_pose_noise2deg"]

@@ -238,7 +238,7 @@ def build_parser():
                       help="also fine-tune with pose supervision at the matching size (640x480), and its BatchNorm-only "
                            "control at that size, and add their rows")
     demo.add_argument("--steps", type=number_argument(integer=True, minimum=1), help="fine-tuning steps of every adapted row and control (default 200)")
-    demo.add_argument("--lr", type=number_argument(minimum=0), help="their learning rate (default 3e-5)")
+    demo.add_argument("--lr", type=number_argument(minimum=0), help="their learning rate (default 1e-4)")
     demo.add_argument("--seed", type=int, help="seed of the renders and the training (default 11)")
     demo.add_argument("--split", choices=["test", "val"],
                       help="score on the test pairs (default) or on the validation trajectory (to choose settings)")

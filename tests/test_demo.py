@@ -48,8 +48,8 @@ def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
     moved.rename(tmp_path)
 
     # the same folder with another setting is refused before any work, naming what changed
-    with pytest.raises(ConfigError, match=r"demo-config\.json.*lr: 3e-05 -> 0\.0001"):
-        demo.main(tmp_path, rows=("base",), overrides={**SMALL, "lr": 1e-4})
+    with pytest.raises(ConfigError, match=r"demo-config\.json.*lr: 0\.0001 -> 3e-05"):
+        demo.main(tmp_path, rows=("base",), overrides={**SMALL, "lr": 3e-5})
     with pytest.raises(ValueError, match="Unknown demo rows"):
         demo.main(tmp_path, rows=("base", "nope"), overrides=SMALL)
 

@@ -63,7 +63,7 @@ conf = {
     "bootstrap_pairs": 200,  # train pairs whose F the base model estimates, evenly spaced along the trajectory
     "steps": 200,  # fine-tuning steps of every adapted row and control
     "batch_size": 2,
-    "lr": 3.0e-5,  # paper: 1e-4 (batch 12); README: the sweep behind it
+    "lr": 1.0e-4,  # chosen on the validation trajectory over 1e-5 and 3e-5 (README); the paper's (batch 12)
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
     "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 1.0},
     # the learned matchers run in fast mode: bf16 (where native; fp32 elsewhere) at a long side of 640, the
