@@ -1,7 +1,7 @@
 """Beyond the paper, in miniature: the epipolar segment and the propagated band against the plain loss.
 
     python benchmarks/bench_segment_band.py --seeds 3 [--split test|val] [--lr LR] [--output outputs/bench_demo]
-        [--diagnostic-pairs 40]
+        [--diagnostic-pairs 40] [--diagnostic-only]
 
 Rows (pose-supervised SCENES on the demo's new domain, as ``bench_ablations.py`` runs them, and sharing its
 folders): clean poses plain and with the segment; poses perturbed by 2° plain, with the segment, with the band
@@ -89,6 +89,7 @@ def main():
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_demo"))
     parser.add_argument("--diagnostic-pairs", type=int, default=40)
     parser.add_argument("--lr", type=float, help="of the training rows; default: the demo's")
+    parser.add_argument("--diagnostic-only", action="store_true", help="no training rows")
     args = parser.parse_args()
     overrides = {"split": args.split, **({"lr": args.lr} if args.lr is not None else {})}
     settings = {**demo.conf, **overrides}
@@ -104,6 +105,8 @@ def main():
     for label, source in sources.items():
         for name, (candidates, covered, wrong) in pseudo_ground_truth_errors(drone, pairs, OPTIONS, **source).items():
             print(f"| {label} | {name} | {candidates:.1f} | {covered:.1f} | {wrong:.1f} |")
+    if args.diagnostic_only:
+        return
 
     _, summary = demo.run_seeds(args.output, args.seeds, ("base", "bn_adapt", *ROWS), overrides)
     print(f"\nsegment and band on the {args.split} split, {demo.conf['test_pairs']} pairs per seed, {overrides}")
