@@ -63,12 +63,9 @@ def pseudo_ground_truth_errors(collection, pairs, loss_confs, noise_deg=0.0, boo
         true_cell = truth["conf_matrix_gt"][0].float().argmax(-1)
         has_truth = truth["conf_matrix_gt"][0].any(-1)
         cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
-        pose = tuple(supervised[k] for k in ("K0", "K1", "R_supervision", "t_supervision"))
         for name, loss_conf in loss_confs.items():
-            directions = epipolar.band_directions(pose, supervised["bootstrapped"], supervised["F_directions"],
-                                                  {**epipolar.defaults, **loss_conf}["pose_sigma_deg"])
-            on_line = epipolar.epipolar_cell_mask(supervised["F"], hw_c, hw_c, cell, cell, pose=pose,
-                                                  F_directions=directions, conf=loss_conf)
+            on_line = trainer.candidate_cells(supervised, supervised["F"], hw_c, cell,
+                                              {**epipolar.defaults, **loss_conf})
             target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"].double(), on_line)
             rows = rows[0] & has_truth
             chosen = target[0].float().argmax(-1)

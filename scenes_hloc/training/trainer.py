@@ -400,12 +400,7 @@ def training_loss(network, batch, loss_conf, autocast):
         cell = (batch["image0"].shape[3] / hw_c[1], batch["image0"].shape[2] / hw_c[0])
         Fm = batch["F"].to(data["conf_matrix"].dtype)
         mask1 = data["mask1"].flatten(1) if "mask1" in data else None
-        pose = tuple(batch[k].to(Fm.dtype) for k in ("K0", "K1", "R_supervision", "t_supervision"))
-        directions = None
-        if loss_conf["band"] == "propagated":
-            directions = epipolar.band_directions(pose, batch["bootstrapped"], batch["F_directions"],
-                                                  loss_conf["pose_sigma_deg"])
-        on_line = epipolar.epipolar_cell_mask(Fm, hw_c, hw_c, cell, cell, mask1, pose, directions, loss_conf)
+        on_line = candidate_cells(batch, Fm, hw_c, cell, loss_conf, mask1)
         if "mask0" in data:
             on_line &= data["mask0"].flatten(1)[:, :, None]
         target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
@@ -429,6 +424,17 @@ def training_loss(network, batch, loss_conf, autocast):
         terms[name] = value.detach()
     terms["matches"] = torch.tensor(float(len(data["mconf"])) / len(batch["image0"]))
     return total, terms
+
+
+def candidate_cells(batch, F, hw_c, cell, loss_conf, mask1=None):
+    """``epipolar.epipolar_cell_mask`` [N, L, S] of a batch's F [N, 3, 3] under the loss conf: the pose behind F for
+    the segment, and for the propagated band each sample's uncertainty of F (``epipolar.band_directions``)."""
+    pose = tuple(batch[k].to(F.dtype) for k in ("K0", "K1", "R_supervision", "t_supervision"))
+    directions = None
+    if loss_conf["band"] == "propagated":
+        directions = epipolar.band_directions(pose, batch["bootstrapped"], batch["F_directions"],
+                                              loss_conf["pose_sigma_deg"])
+    return epipolar.epipolar_cell_mask(F, hw_c, hw_c, cell, cell, mask1, pose, directions, loss_conf)
 
 
 def keypoint_training_loss(network, batch, loss_conf, autocast):
