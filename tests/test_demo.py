@@ -88,3 +88,19 @@ def test_the_eval_size_row_is_measured_against_its_own_size_control():
     assert set(table["scenes_pose_eval_size"]) == {"base", "bn_adapt", "bn_adapt_eval_size"}
     assert set(table["scenes_pose"]) == {"base", "bn_adapt"}
     assert set(table["bn_adapt_eval_size"]) == {"base"}
+
+
+def test_bootstrap_pairs_are_spread_over_the_whole_trajectory():
+    pairs = [(f"{i}", f"{i + 1}") for i in range(717)]
+    chosen = demo.evenly_spaced(pairs, 200)
+    assert len(chosen) == 200 and len(set(chosen)) == 200
+    assert chosen[0] == pairs[0] and chosen[-1] == pairs[-1]  # the last part of the trajectory is not left out
+    gaps = [int(b[0]) - int(a[0]) for a, b in zip(chosen, chosen[1:])]
+    assert set(gaps) <= {3, 4}
+    assert demo.evenly_spaced(pairs, 1000) == pairs
+    assert demo.evenly_spaced(pairs, 1) == [pairs[0]]
+
+
+def test_demo_refuses_a_bootstrap_pair_count_below_one(tmp_path):
+    with pytest.raises(ConfigError, match="bootstrap_pairs"):
+        demo.main(tmp_path, rows=("base",), overrides={"bootstrap_pairs": 0})

@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 from .. import logger, match_dense, reconstruction
-from ..config import check_unchanged, deep_update, merge, resolve_bases
+from ..config import check_number, check_unchanged, deep_update, merge, resolve_bases
 from ..data import synthetic
 from ..evaluate import SUMMARY_KEYS, ground_truth
 from ..evaluate import main as evaluate
@@ -63,7 +63,7 @@ conf = {
     "bootstrap_pairs": 200,  # train pairs whose F the base model estimates, evenly spaced along the trajectory
     "steps": 200,  # fine-tuning steps of every adapted row and control
     "batch_size": 2,
-    "lr": 1.0e-4,  # chosen on the validation trajectory over 1e-5 and 3e-5 (README); the paper's (batch 12)
+    "lr": 3.0e-5,  # chosen on the validation trajectories of seeds 11-13 over 1e-4 (README); the paper's 1e-4 is at batch 12
     "loss": {"lambda": 0.5, "coarse_loss": "bce"},
     "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 1.0},
     # the learned matchers run in fast mode: bf16 (where native; fp32 elsewhere) at a long side of 640, the
@@ -203,6 +203,16 @@ def table(rows, row_gains):
     return "\n".join(lines)
 
 
+def evenly_spaced(items, count):
+    """``count`` of ``items`` at evenly spaced positions from the first to the last (all when there are fewer), so
+    that a subset of a trajectory's pairs covers all of it."""
+    if count >= len(items):
+        return list(items)
+    if count == 1:
+        return [items[0]]
+    return [items[round(i * (len(items) - 1) / (count - 1))] for i in range(count)]
+
+
 def check_rows(rows):
     unknown = [row for row in rows if row not in ROWS + OPTIONAL_ROWS]
     if unknown:
@@ -219,6 +229,7 @@ def main(output=None, rows=ROWS, overrides=None):
     start = time.perf_counter()
     settings = merge(conf, overrides, "demo overrides")
     check_rows(rows)
+    check_number(settings["bootstrap_pairs"], "bootstrap_pairs", "demo overrides", integer=True, minimum=1)
     if settings["split"] not in ("test", "val"):
         raise ValueError(f"demo split must be 'test' or 'val', got '{settings['split']}'")
     output = Path(output) if output is not None else Path(tempfile.mkdtemp(prefix="scenes-demo-"))
@@ -267,9 +278,8 @@ def main(output=None, rows=ROWS, overrides=None):
         """F of evenly spaced train pairs from the row's own base matcher's matches, then fine-tuning."""
         sparse = row in SPARSE_ROWS
         pairs = output / "pairs-bootstrap.txt"
-        train_pairs = parse_pairs(drone / "pairs-train.txt")  # in trajectory order: take them evenly spaced
-        spacing = max(1, len(train_pairs) // settings["bootstrap_pairs"])
-        write_pairs(pairs, train_pairs[::spacing][:settings["bootstrap_pairs"]])
+        train_pairs = parse_pairs(drone / "pairs-train.txt")  # in trajectory order
+        write_pairs(pairs, evenly_spaced(train_pairs, settings["bootstrap_pairs"]))
         supervision = bootstrap.main(settings["bootstrap"],
                                      sparse_conf() if sparse else learned_conf(base_weights, settings),
                                      drone / "images", pairs, output / ("bootstrap-lightglue.h5" if sparse else
