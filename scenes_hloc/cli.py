@@ -224,7 +224,7 @@ def build_parser():
     export.add_argument("--float32", action="store_true", help="keep float32 storage (default: float16)")
     export.set_defaults(run=_export)
 
-    from .pipelines.demo import ABLATIONS
+    from .pipelines.demo import ABLATIONS, conf as demo_conf
     demo = commands.add_parser(
         "demo", help="SCENES end to end on synthetic domains with the shipped base model (no downloads)",
         description="Render a new domain, evaluate SIFT and the shipped base model, fine-tune with pose "
@@ -237,9 +237,9 @@ def build_parser():
     demo.add_argument("--eval-size-row", action="store_true",
                       help="also fine-tune with pose supervision at the matching size (640x480), and its BatchNorm-only "
                            "control at that size, and add their rows")
-    demo.add_argument("--steps", type=number_argument(integer=True, minimum=1), help="fine-tuning steps of every adapted row and control (default 200)")
-    demo.add_argument("--lr", type=number_argument(minimum=0), help="their learning rate (default 1e-4)")
-    demo.add_argument("--seed", type=int, help="seed of the renders and the training (default 11)")
+    demo.add_argument("--steps", type=number_argument(integer=True, minimum=1), help=f"fine-tuning steps of every adapted row and control (default {demo_conf['steps']})")
+    demo.add_argument("--lr", type=number_argument(minimum=0), help=f"their learning rate (default {demo_conf['lr']:g})")
+    demo.add_argument("--seed", type=int, help=f"seed of the renders and the training (default {demo_conf['seed']})")
     demo.add_argument("--split", choices=["test", "val"],
                       help="score on the test pairs (default) or on the validation trajectory (to choose settings)")
     demo.set_defaults(run=_demo)

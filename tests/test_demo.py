@@ -1,5 +1,6 @@
 """The demo pipeline end to end, shrunk to seconds (the shipped base model is required)."""
 import json
+import re
 
 import pytest
 
@@ -48,8 +49,9 @@ def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
     moved.rename(tmp_path)
 
     # the same folder with another setting is refused before any work, naming what changed
-    with pytest.raises(ConfigError, match=r"demo-config\.json.*lr: 0\.0001 -> 3e-05"):
-        demo.main(tmp_path, rows=("base",), overrides={**SMALL, "lr": 3e-5})
+    other_lr = demo.conf["lr"] * 2
+    with pytest.raises(ConfigError, match=r"demo-config\.json.*" + re.escape(f"lr: {demo.conf['lr']!r} -> {other_lr!r}")):
+        demo.main(tmp_path, rows=("base",), overrides={**SMALL, "lr": other_lr})
     with pytest.raises(ValueError, match="Unknown demo rows"):
         demo.main(tmp_path, rows=("base", "nope"), overrides=SMALL)
 
