@@ -1,13 +1,16 @@
-"""Every shipped conf and the peers on the real posed collections the package assembles from packaged data.
+"""Every shipped conf and the peers on the posed collections the package assembles from packaged data.
 
-    python benchmarks/bench_real.py --opencv-data DIR
+    python benchmarks/bench_real.py [--opencv-data DIR] [--visp-data DIR]
                                     [--output outputs/bench_real] [--confs CONF ...] [--weights CONF=PATH ...]
                                     [--device cpu] [--threads N]
 
 Collections (built once into --output and reused; each module says where its photographs come from):
 ``opencv_stereo`` (``scenes_hloc/data/stereo_rig.py``): 13 photographed pairs of a calibrated stereo rig,
 OpenCV's sample data (Apache-2.0 / BSD-3-Clause; Debian package ``opencv-doc``, folder examples/data), given as
-``--opencv-data``. It is a test collection: no training and no choice of a setting uses it.
+``--opencv-data``. ``visp_castle`` (``scenes_hloc/data/posed_sequence.py``): 40 **rendered** images of a textureless
+castle model with their poses, ViSP's ``mbt-depth/Castle-simu`` (GPL-2; Debian package ``visp-images-data``, folder
+ViSP-images), given as ``--visp-data``: a domain none of the package's models saw, not photographs. Both are test
+collections: no training and no choice of a setting uses them.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
 ``--output/COLLECTION/scores/CONF.json`` and read back on a rerun. Prints one table and writes
@@ -19,7 +22,7 @@ import statistics
 from pathlib import Path
 
 from bench_matchers import add_matcher_arguments, build_error, matcher_setup, run
-from scenes_hloc.data import stereo_rig
+from scenes_hloc.data import posed_sequence, stereo_rig
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.viz import plot_bars
@@ -45,14 +48,22 @@ def score(folder, name, weights, args):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--opencv-data", type=Path, required=True,
-                        help="OpenCV's samples/data folder (left01.jpg, ...)")
+    parser.add_argument("--opencv-data", type=Path, help="OpenCV's samples/data folder (left01.jpg, ...)")
+    parser.add_argument("--visp-data", type=Path,
+                        help="ViSP's images data folder (ViSP-images, with mbt-depth/Castle-simu)")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_real"))
     parser.add_argument("--confs", nargs="+", default=DEFAULT_CONFS)
     add_matcher_arguments(parser)
     args = parser.parse_args()
+    if args.opencv_data is None and args.visp_data is None:
+        parser.error("give at least one collection's source: --opencv-data and/or --visp-data")
     weights = matcher_setup(args, args.confs)
-    folders = {"opencv_stereo": stereo_rig.main(args.opencv_data, args.output / "opencv_stereo", "opencv_stereo")}
+    folders = {}
+    if args.opencv_data is not None:
+        folders["opencv_stereo"] = stereo_rig.main(args.opencv_data, args.output / "opencv_stereo", "opencv_stereo")
+    if args.visp_data is not None:
+        folders["visp_castle"] = posed_sequence.main(args.visp_data / "mbt-depth" / "Castle-simu",
+                                                     args.output / "visp_castle", "visp_castle")
 
     table, skipped = {}, []
     for name in args.confs:
@@ -65,7 +76,7 @@ def main():
 
     header = "| conf | " + " | ".join(f"{c} AUC@5 / 10 / 20, P" for c in folders) + " | mean AUC@10 |"
     counts = ", ".join(f"{c} ({len(parse_pairs(f / 'pairs.txt'))} pairs)" for c, f in folders.items())
-    lines = [f"Real posed collections: {counts}", "", header, "|---" * (len(folders) + 2) + "|"]
+    lines = [f"Posed collections: {counts}", "", header, "|---" * (len(folders) + 2) + "|"]
     for name, rows in table.items():
         cells = [f"{r['auc@5']:.1f} / **{r['auc@10']:.1f}** / {r['auc@20']:.1f}, {r['precision']:.1f}"
                  for r in rows.values()]
@@ -80,7 +91,7 @@ def main():
         tmp.write_text(json.dumps({"collections": {c: str(f) for c, f in folders.items()}, "scores": table}, indent=2))
     plot_bars(args.output / "results.png", {name: {c: r["auc@10"] for c, r in rows.items()}
                                             for name, rows in table.items()},
-              title="relative-pose AUC@10 on real posed collections (benchmarks/bench_real.py)")
+              title="relative-pose AUC@10 on posed collections (benchmarks/bench_real.py)")
 
 
 if __name__ == "__main__":
