@@ -108,6 +108,12 @@ def _prepare_stereo_rig(args):
     print(f"Wrote the posed stereo collection to {output}")
 
 
+def _prepare_posed_sequence(args):
+    from .data import posed_sequence
+    output = posed_sequence.main(args.source, args.output, args.collection)
+    print(f"Wrote the posed sequence collection to {output}")
+
+
 def _prepare_photo_planes(args):
     from .data import photo_planes
     overrides = {k: v for k, v in (("views_per_photo", args.views), ("seed", args.seed),
@@ -340,6 +346,17 @@ def build_parser():
     prep.add_argument("--output", type=Path, required=True)
     prep.add_argument("--collection", choices=sorted(stereo_rig.confs), default="opencv_stereo")
     prep.set_defaults(run=_prepare_stereo_rig)
+
+    from .data import posed_sequence
+    prep = commands.add_parser(
+        "prepare-posed-sequence", help="an image sequence with its camera poses -> posed collection",
+        description="Check the poses against the images (SIFT), write the images with a COLMAP model and pairs "
+                    "turned by a rotation floor (README: posed collections).")
+    prep.add_argument("--source", type=Path, required=True,
+                      help="folder of the sequence (visp_castle: ViSP-images/mbt-depth/Castle-simu)")
+    prep.add_argument("--output", type=Path, required=True)
+    prep.add_argument("--collection", choices=sorted(posed_sequence.confs), default="visp_castle")
+    prep.set_defaults(run=_prepare_posed_sequence)
 
     planes = commands.add_parser(
         "prepare-photo-planes",
