@@ -1,6 +1,8 @@
 """The posed-sequence collection: a rendered sequence with its poses becomes a posed collection; wrong poses are
 refused against the images themselves."""
 import json
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -11,7 +13,7 @@ from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.pairs import parse_pairs
 
 SIZE = (640, 480)
-CAMERA = [500.0, 500.0, 320.0, 240.0]
+CAMERA = posed_sequence.confs["visp_castle"]["camera"]
 K = np.array([[CAMERA[0], 0, CAMERA[2]], [0, CAMERA[1], CAMERA[3]], [0, 0, 1]])
 TEXELS = 900  # the plane z = 0 spans [-1.5, 1.5]^2 world units in TEXELS^2 texels
 TURN_DEG = [0, 4, 8, 12, 16, 20, 24]
@@ -60,7 +62,7 @@ def write_sequence(folder, perturb=None):
 
 
 def conf(**changes):
-    return {**posed_sequence.confs["visp_castle"], "camera": CAMERA, **changes}
+    return {**posed_sequence.confs["visp_castle"], **changes}
 
 
 def test_sequence_collection_keeps_the_poses_and_pairs_by_rotation(tmp_path):
@@ -102,3 +104,11 @@ def test_bad_sequences_are_refused(tmp_path):
         posed_sequence.main(source, tmp_path / "c", conf())
     with pytest.raises(ValueError, match="no two images whose viewing directions differ by 90"):
         posed_sequence.main(write_sequence(tmp_path / "seq2"), tmp_path / "d", conf(pair_rotation_deg=90.0))
+
+
+def test_command_line_builds_the_collection(tmp_path):
+    command = [sys.executable, "-m", "scenes_hloc.cli", "prepare-posed-sequence", "--source",
+               str(write_sequence(tmp_path / "seq")), "--output", str(tmp_path / "collection")]
+    done = subprocess.run(command, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "collection" / "collection.json").read_text())["pairs"] == 4
