@@ -6,8 +6,8 @@ file, so ``scenes-hloc evaluate`` scores matchers on them like on any posed coll
 first later image whose viewing direction has turned by at least ``pair_rotation_deg`` (a trajectory's
 neighbours share little baseline, so a rotation floor keeps the translation direction measurable). The poses are
 checked against the images themselves: the SIFT matches of every pair that a fundamental matrix fitted to them
-keeps must lie within a pixel of their epipolar lines under the poses (median), or the collection is refused as no
-ground truth.
+keeps (pairs with at least 8 of them) must lie within a pixel of their epipolar lines under the poses (median), or
+the collection is refused as no ground truth.
 
 The ``visp_castle`` collection: ViSP's ``mbt-depth/Castle-simu`` sequence (Debian and Ubuntu ship it in package
 ``visp-images-data`` under ``/usr/share/visp-images-data/ViSP-images``; licence GPL-2, Inria), 40 **rendered**
@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from .. import logger
-from ..geometry import epipolar_errors, fundamental_from_pose
+from ..geometry import epipolar_errors, fundamental_from_pose, relative_pose, rotation_error
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
@@ -61,19 +61,15 @@ def read_pose(path):
     return R, T[:3, 3]
 
 
-def rotation_between_deg(R0, R1):
-    """Angle (degrees) of the relative rotation R1 R0ᵀ."""
-    cosine = (np.trace(R1 @ R0.T) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
-
-
 def rotation_pairs(rotations, min_deg):
     """Index pairs (i, j): each i with the first j > i whose rotation from i is at least ``min_deg``."""
+    R = torch.as_tensor(np.asarray(rotations))
+    angles = rotation_error(R[:, None], R[None])  # [N, N] degrees
     pairs = []
-    for i, R0 in enumerate(rotations):
-        j = next((j for j in range(i + 1, len(rotations)) if rotation_between_deg(R0, rotations[j]) >= min_deg), None)
-        if j is not None:
-            pairs.append((i, j))
+    for i in range(len(R)):
+        later = torch.nonzero(angles[i, i + 1:] >= min_deg)
+        if len(later):
+            pairs.append((i, i + 1 + int(later[0])))
     return pairs
 
 
@@ -132,9 +128,8 @@ def main(source, output, conf="visp_castle"):
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     checks = {}
     for i, j in tqdm(index_pairs, desc="poses against SIFT", unit="pair"):
-        (R0, t0), (R1, t1) = poses[i], poses[j]
-        R, t = R1 @ R0.T, t1 - R1 @ R0.T @ t0
-        F = fundamental_from_pose(*(torch.as_tensor(a) for a in (K, K, R, t))).numpy()
+        R, t = relative_pose(*(torch.as_tensor(a) for a in (*poses[i], *poses[j])))
+        F = fundamental_from_pose(torch.as_tensor(K), torch.as_tensor(K), R, t).numpy()
         error, matches = sift_epipolar_error(images[i], images[j], F)
         checks[f"{image_paths[i].stem} {image_paths[j].stem}"] = {"median_px": error, "matches": matches}
         if error > MAX_EPIPOLAR_ERROR_PX:
