@@ -102,6 +102,13 @@ def test_bad_sequences_are_refused(tmp_path):
     (source / "CameraPose" / "Camera_007.txt").write_text("1 0 0\n")
     with pytest.raises(ValueError, match="Camera_007.txt: expected a 4x4"):
         posed_sequence.main(source, tmp_path / "c", conf())
+    (source / "CameraPose" / "Camera_007.txt").write_text((source / "CameraPose" / "Camera_006.txt").read_text())
+    (source / "Images" / "Image_0007.pgm").write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="Image_0007.pgm: not a readable image"):
+        posed_sequence.main(source, tmp_path / "e", conf())
+    cv2.imwrite(str(source / "Images" / "Image_0007.pgm"), np.zeros((240, 320), np.uint8))
+    with pytest.raises(ValueError, match=r"Image_0007.pgm: size \(320, 240\), expected \(640, 480\)"):
+        posed_sequence.main(source, tmp_path / "f", conf())
     with pytest.raises(ValueError, match="no two images whose viewing directions differ by 90"):
         posed_sequence.main(write_sequence(tmp_path / "seq2"), tmp_path / "d", conf(pair_rotation_deg=90.0))
 
