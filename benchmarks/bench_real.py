@@ -13,7 +13,7 @@ ViSP-images), given as ``--visp-data``: a domain none of the package's models sa
 collections: no training and no choice of a setting uses them.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
-``--output/COLLECTION/scores/CONF.json`` and read back on a rerun. Prints one table and writes
+``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights``. Prints one table and writes
 ``results.md``, ``results.json`` and ``results.png`` (AUC@10).
 """
 import argparse
@@ -27,7 +27,7 @@ from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.viz import plot_bars
 
-DEFAULT_CONFS = ["sift", "scenes", "scenes_synth_drone", "xfeat", "xfeat+lighterglue", "disk+lightglue",
+DEFAULT_CONFS = ["sift", "scenes", "scenes_base", "scenes_synth_drone", "xfeat", "xfeat+lighterglue", "disk+lightglue",
                  "aliked+lightglue"]
 
 
@@ -35,7 +35,9 @@ def score(folder, name, weights, args):
     """evaluate's summary of conf ``name`` on the collection in ``folder`` (cached), with time per pair."""
     cache = folder / "scores" / f"{name}.json"
     if cache.exists():
-        return json.loads(cache.read_text())
+        cached = json.loads(cache.read_text())
+        if cached["weights"] == weights:  # scores of other --weights are measured again
+            return cached
     results, seconds = run(name, folder / "images", folder / "sparse", folder / "pairs.txt", weights, args.device)
     summary = {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
     summary.update(matches=statistics.mean(row["n_matches"] for row in results["pairs"]),

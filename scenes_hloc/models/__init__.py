@@ -56,6 +56,14 @@ confs = {
                   "min_long_side": 960},
         "preprocessing": {"grayscale": True, "resize_max": 960},
     },
+    # the base after a third stage on the rooms and on photo planes (scikit-image's photographs seen as textured
+    # planes, configs/pretrain_scenes_photo.yaml): better than the base on both validation sets (held-out
+    # photographs' planes, the validation room), so it is the default below
+    "scenes_photo": {
+        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_photo.pt"),
+                  "min_long_side": 960},
+        "preprocessing": {"grayscale": True, "resize_max": 960},
+    },
     "scenes_synth_drone": {
         "model": {"name": "matchformer", "variant": "mini_la",
                   "weights": str(PACKAGED_WEIGHTS / "scenes_synth_drone.pt"), "min_long_side": 640},
@@ -85,7 +93,7 @@ confs = {
 }
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
 # fine-tune (on real photographs the base beats the drone-hall specialist: benchmarks/bench_real.py)
-confs["scenes"] = copy.deepcopy(confs["scenes_base"])
+confs["scenes"] = copy.deepcopy(confs["scenes_photo"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:
