@@ -15,9 +15,10 @@ def indoor_320(tmp_path_factory):
 
 @pytest.fixture
 def fast_base(monkeypatch):
-    """The shipped base at the 320x240 renders' size instead of its conf's 960 long side (a ninth of the
-    pixels) for tests of the plumbing around its matches, not of their accuracy."""
-    monkeypatch.setitem(models.confs["scenes_base"]["model"], "min_long_side", 320)
+    """The shipped models at the 320x240 renders' size instead of their confs' 960 long side (a ninth of the
+    pixels) for tests of the plumbing around their matches, not of their accuracy."""
+    for name in ("scenes", "scenes_base", "scenes_photo"):
+        monkeypatch.setitem(models.confs[name]["model"], "min_long_side", 320)
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -4,19 +4,21 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 
+from scenes_hloc import models
 from scenes_hloc.cli import main as cli_main
 from scenes_hloc.config import ConfigError
 from scenes_hloc.io.pairs import parse_pairs, write_pairs
 from scenes_hloc.io.supervision import read_supervision
-from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.pipelines import adapt
 
-pytestmark = pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base")
+pytestmark = pytest.mark.skipif(not Path(models.confs["scenes"]["model"]["weights"]).exists(),
+                                reason="needs the shipped default model")
 
 # 24 renders of 320x240: the teacher at their size, small pair thresholds, two steps, 3 held-out pairs scored
 SMALL = {"pairs": {"num_matched": 3, "sequential": 2}, "holdout": 0.25, "teacher": {"long_side": 320},
@@ -37,8 +39,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
              "eval_pairs": write_pairs(tmp_path / "test-pairs.txt", parse_pairs(indoor_320 / "pairs-test.txt")[:3])}
     result = adapt.main(SMALL, images, output, **posed)
     saved = json.loads((output / "adapted.json").read_text())
-    assert saved["conf"] == "scenes_base" and saved["selected"] in ("adapted", "base")
-    assert saved["supervision"] == "bootstrap" and saved["teacher"]["conf"] == "scenes_base"
+    assert saved["conf"] == "scenes" and saved["selected"] in ("adapted", "base")
+    assert saved["supervision"] == "bootstrap" and saved["teacher"]["conf"] == "scenes"
     state, header = read_checkpoint(output / "model.pt")
     assert header["arch"] == "matchformer" and state
     assert set(result["rows"]) == {"base", "bn_only", "adapted"}
@@ -53,7 +55,7 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     assert (output / "matches_base.png").stat().st_size > 1000 and (output / "matches_adapted.png").exists()
     # the control moved BatchNorm statistics only
     bn, _ = read_checkpoint(output / "runs" / "bn_only" / "model.pt")
-    base, _ = read_checkpoint(PACKAGED_WEIGHTS / "scenes_base.pt")
+    base, _ = read_checkpoint(models.confs["scenes"]["model"]["weights"])
     assert all(torch.equal(bn[k].float(), base[k].float()) for k in base if k.endswith("weight"))
     assert any(not torch.equal(bn[k].float(), base[k].float()) for k in base if k.endswith("running_mean"))
 
@@ -72,7 +74,7 @@ def test_a_student_that_never_beats_the_base_leaves_the_base(indoor_320, tmp_pat
     assert result["selected"] == "base" and result["best_step"] == 0
     assert "the output is the base" in (output / "report.md").read_text()
     state, _ = read_checkpoint(output / "model.pt")
-    base, _ = read_checkpoint(PACKAGED_WEIGHTS / "scenes_base.pt")
+    base, _ = read_checkpoint(models.confs["scenes"]["model"]["weights"])
     assert all(torch.equal(state[k].float(), base[k].float()) for k in base)
 
 
@@ -86,7 +88,7 @@ def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_
     # a teacher that accepts no pair: the message says what was found, and nothing is half-written
     images, output = _images(indoor_320, tmp_path), tmp_path / "out-strict"
     strict = {**SMALL, "bootstrap": {"min_matches": 10 ** 6, "min_inliers": 8}}
-    with pytest.raises(ValueError, match=r"teacher 'scenes_base' gave F for only 0 of the \d+ train pairs"):
+    with pytest.raises(ValueError, match=r"teacher 'scenes' gave F for only 0 of the \d+ train pairs"):
         adapt.main(strict, images, output)
     assert not (output / "model.pt").exists() and not (output / "adapted.json").exists()
     # no retrieval pair above the floor and no sequential neighbours: said before any matching
@@ -123,7 +125,7 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
     launcher = tmp_path / "launch.py"  # the fast_base fixture's change, in every rank's process
     launcher.write_text(
         "import json, sys\nfrom scenes_hloc import models\nfrom scenes_hloc.pipelines import adapt\n"
-        "models.confs['scenes_base']['model']['min_long_side'] = 320\n"
+        "models.confs['scenes']['model']['min_long_side'] = 320\n"
         "adapt.main(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3])\n")
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29573",
                str(launcher), json.dumps(SMALL), str(images), str(output)]

@@ -100,6 +100,26 @@ def test_coarse_loss_counts_only_the_supervised_rows(kind):
     assert target[1].any() and mixed.item() == pytest.approx(alone.item(), rel=1e-6)
 
 
+@pytest.mark.parametrize("argmax", [True, False])
+def test_bce_is_the_row_sum_of_entry_wise_cross_entropies(argmax):
+    """The one-pass form against its definition: −[t·log p + (1 − t)·log(1 − p)] summed over each supervised
+    row, averaged over the rows; values and gradients, with one target per row and with the whole line."""
+    F = torch.stack([_fundamental(6), _fundamental(7)]).double()
+    on_line = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    conf = torch.rand(2, H_C * W_C, H_C * W_C, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    conf[0, :3] = torch.tensor([0.0, 1.0, 1e-9]).repeat_interleave(H_C * W_C // 3 + 1)[:H_C * W_C]  # clamped
+    target, rows = epipolar_pseudo_ground_truth(conf, on_line, argmax)
+    rows[1, :5] = False
+    conf.requires_grad_()
+    p = conf.clamp(1e-6, 1 - 1e-6)
+    reference = -(target * p.log() + (~target) * (1 - p).log())[rows].sum(-1).mean()
+    expected, = torch.autograd.grad(reference, conf)
+    loss = coarse_epipolar_loss(conf, target, rows, {"coarse_loss": "bce"})
+    gradient, = torch.autograd.grad(loss, conf)
+    assert loss.item() == pytest.approx(reference.item(), rel=1e-12)
+    assert torch.allclose(gradient, expected, rtol=1e-10, atol=1e-15)
+
+
 def test_fine_loss_gradient_moves_matches_toward_the_line_and_the_truth():
     F = _fundamental(3)
     rng = np.random.default_rng(0)

@@ -218,7 +218,7 @@ def epipolar_pseudo_ground_truth(conf_matrix, on_line, argmax=True):
     rows = on_line.any(-1)
     if not argmax:
         return on_line, rows
-    masked = conf_matrix.detach().masked_fill(~on_line, -math.inf)
+    masked = torch.where(on_line, conf_matrix.detach(), -math.inf)
     best = masked.argmax(-1, keepdim=True)
     target = torch.zeros_like(on_line).scatter_(-1, best, True) & rows[..., None]
     return target, rows
@@ -239,8 +239,11 @@ def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
     if not rows.any():
         return conf_matrix.sum() * 0
     if conf["coarse_loss"] == "bce":
-        entry = -(target * p.log() + (~target) * (1 - p).log())
-        return entry[rows].sum(-1).mean()
+        # a row's sum −Σ_j log(1 − p_j) − Σ_targets [log p − log(1 − p)]: one pass over the [N, L, S] entries
+        # instead of an entry-wise mix of both logs (training at 640×480 spends seconds in such passes)
+        negatives = torch.log1p(-p).sum(-1)[rows].sum()
+        positives = p[target & rows[..., None]]
+        return -(negatives + (positives.log() - torch.log1p(-positives)).sum()) / rows.sum()
     if conf["coarse_loss"] == "focal":
         positives = p[target & rows[..., None]]
         return (-conf["focal_alpha"] * (1 - positives) ** conf["focal_gamma"] * positives.log()).mean()

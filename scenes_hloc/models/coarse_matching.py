@@ -21,6 +21,7 @@ default_config = {
 }
 
 MASKED_LOGIT = -1e9
+FLOAT32_MIN_LOG = -87.0  # exp of it ≈ 1.6e-38, just above float32's smallest normal number
 
 
 def border_allowed(mask, height, width, border):
@@ -108,7 +109,8 @@ class CoarseMatching(nn.Module):
                 # training: log-space confidences keep a gradient where the product underflows
                 log_conf = F.log_softmax(sim, 1) + F.log_softmax(sim, 2)
                 data["log_conf_matrix"] = log_conf
-                conf = log_conf.exp()
+                # exp below float32's range is 3x slower (and underflows to 0 anyway)
+                conf = log_conf.clamp(min=FLOAT32_MIN_LOG).exp()
             else:
                 conf = dual_softmax_inplace(f0, f1, valid)
         data["conf_matrix"] = conf

@@ -6,7 +6,7 @@ channels-last ``[B, C, H, W]`` views of the token tensors, so no layout copies a
 
 Large token grids are processed in row tiles so that the 4x-wide MLP intermediates stay in the CPU
 cache (on this class of machine that is worth ~2x over whole-tensor ops); the math is unchanged,
-tiles are only a schedule, and everything stays differentiable.
+tiles are only a schedule, and everything stays differentiable (under autograd a stage runs as one tile).
 """
 import torch
 import torch.nn as nn
@@ -234,6 +234,10 @@ class AttentionStage(nn.Module):
         """x: [B, Cin, H, W] -> [B, dim, H/stride, W/stride] (channels-last)."""
         tokens, H, W = self.patch_embed(x)
         rows_per_tile = max(1, self.tile_tokens // (W * tokens.shape[0]))
+        if torch.is_grad_enabled() and tokens.requires_grad:
+            # training keeps every tile's intermediates for backward anyway, and the backward of each tile's
+            # slice of the grid fills a zero tensor of the whole grid: one tile (a full slice is an alias)
+            rows_per_tile = H
         for block in self.block:
             tokens = block(tokens, H, W, rows_per_tile)
         return grid_view(self.norm(tokens), H, W)

@@ -56,7 +56,7 @@ MIN_HOLDOUT_PAIRS = 2  # supervised held-out pairs the guard needs
 
 confs = {
     "default": {
-        "base": {"conf": "scenes_base", "weights": None},  # weights None: the conf's own
+        "base": {"conf": "scenes", "weights": None},  # the package's default; weights None: the conf's own
         # conf None: the base (bootstrapping); every teacher matches at this long side (the paper's run size)
         "teacher": {"conf": None, "weights": None, "long_side": 640},
         "pairs": {"retrieval": "gradient_gem", "num_matched": 5, "min_score": 0.24, "sequential": 0},
