@@ -1,8 +1,8 @@
 """``adapt`` as a user runs it, on a folder of unposed images of the demo's new domain, with its wall time.
 
     python benchmarks/bench_adapt.py [--split test|val] [--num-images 40] [--seed 11] [--eval-pairs 30] [--scale 2]
-                                     [--output outputs/bench_adapt] [--teacher CONF] [--steps N] [--lr LR]
-                                     [--batchnorm frozen|train]
+                                     [--output outputs/bench_adapt] [--base CONF] [--teacher CONF] [--steps N]
+                                     [--lr LR] [--batchnorm frozen|train]
 
 The demo's hall (``synth_drone``, rendered for --seed at --scale times the demo's 320x240, by default 640x480 as
 photographs are nearer the matcher's 960 px run size than the demo's renders; or reused from an earlier render
@@ -28,6 +28,7 @@ def main():
     parser.add_argument("--eval-pairs", type=int, default=30)
     parser.add_argument("--scale", type=int, default=2, help="render size: this times the demo's 320x240")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_adapt"))
+    parser.add_argument("--base", help=f"matcher conf to adapt (default: adapt's, {adapt.confs['default']['base']['conf']})")
     parser.add_argument("--teacher", help="teacher conf (default: the base)")
     parser.add_argument("--steps", type=int)
     parser.add_argument("--lr", type=float)
@@ -53,9 +54,12 @@ def main():
     eval_pairs = write_pairs(args.output / f"eval-pairs_{args.split}_seed-{args.seed}_x{args.scale}.txt",
                              [p for p in pairs if p[0] in chosen and p[1] in chosen][:args.eval_pairs])
     overrides = {"train": {k: getattr(args, k) for k in ("steps", "lr", "batchnorm") if getattr(args, k) is not None}}
+    if args.base:
+        overrides["base"] = {"conf": args.base}
     if args.teacher:
         overrides["teacher"] = {"conf": args.teacher}
-    label = "_".join(f"{k}-{v}" for k, v in sorted({**overrides["train"], "teacher": args.teacher}.items())
+    label = "_".join(f"{k}-{v}" for k, v in sorted({**overrides["train"], "base": args.base,
+                                                     "teacher": args.teacher}.items())
                      if v is not None) or "defaults"
     start = time.perf_counter()
     result = adapt.main(overrides, folder, args.output / f"adapt_{args.split}_seed-{args.seed}_x{args.scale}_{label}",
