@@ -13,10 +13,10 @@ def shipped_confs():
 
 
 def test_every_shipped_file_belongs_to_a_conf_and_loads_strictly_into_it():
-    shipped = shipped_confs()
+    by_file = {Path(c["model"]["weights"]).name: (name, c) for name, c in shipped_confs().items()}
     files = {p.name for p in PACKAGED_WEIGHTS.glob("*.pt")}
-    assert files and files == {Path(c["model"]["weights"]).name for c in shipped.values()}
-    for name, conf in shipped.items():
+    assert files and files == set(by_file)
+    for name, conf in by_file.values():  # each file once ('scenes' shares its file with the conf it copies)
         matcher = load_model(conf["model"], "cpu")  # strict: a missing or mis-shaped key raises
         assert matcher.checkpoint_header["arch"] == "matchformer", name
 
