@@ -7,6 +7,7 @@ import pytest
 from scenes_hloc.config import ConfigError
 from scenes_hloc.models import PACKAGED_WEIGHTS
 from scenes_hloc.pipelines import demo
+from test_lightglue_scenes import needs_peers
 
 pytestmark = pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(),
                                 reason="the shipped base model scenes_hloc/weights/scenes_base.pt is not built yet")
@@ -56,6 +57,7 @@ def test_demo_runs_every_step_and_writes_its_outputs(tmp_path):
         demo.main(tmp_path, rows=("base", "nope"), overrides=SMALL)
 
 
+@needs_peers
 def test_demo_lightglue_rows_fine_tune_the_sparse_matcher(tmp_path):
     rows = ("base", "lightglue", "lightglue_pose", "lightglue_bootstrap")
     results = demo.main(tmp_path, rows=rows, overrides={**SMALL, "report": False})
