@@ -3,9 +3,9 @@
 glibc's malloc serves a block above its mmap threshold (128 KiB, adapting up to 32 MiB) with a fresh mapping
 and unmaps it when freed, and returns a freed heap top above its trim threshold to the kernel. A network
 allocates tensors of tens to hundreds of MiB per layer, so every one of them is first touched page by page:
-one page fault per 4 KiB. On a 640×480 pair that was a fifth of ASpanFormer's forward and two fifths of a
-MatchFormer training step (``benchmarks/``; the README's speed section has the figures). Raising both
-thresholds keeps those blocks in the heap, where the next layer reuses them already mapped.
+one page fault per 4 KiB. On a 640×480 pair that was a fifth to a third of ASpanFormer's forward and a third
+to nearly a half of a MatchFormer training step (``benchmarks/``; the README's speed section has the figures).
+Raising both thresholds keeps those blocks in the heap, where the next layer reuses them already mapped.
 
 The price: the process keeps its peak heap (measured +11 % peak RSS on a 640×480 training step). Set
 ``SCENES_HLOC_MALLOC=system`` to keep the C library's own policy; glibc's ``MALLOC_MMAP_THRESHOLD_`` /
