@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from scenes_hloc.memory import retain_freed_memory
+from scenes_hloc.memory import apply_configured_policy
 from scenes_hloc.models import PACKAGED_WEIGHTS, default_device
 from scenes_hloc.models.matchformer import VARIANTS, Matcher
 from scenes_hloc.models.wrapper import bf16_is_native
@@ -152,7 +152,7 @@ def common_arguments(parser):
 def start_report(args):
     """Device set-up and table header; returns (device, pair, matmul peaks)."""
     # as load_model does for every matcher the package runs
-    retain_freed_memory()
+    apply_configured_policy()
     device = default_device(args.device)
     torch.set_num_threads(args.threads)
     pair = test_pair(device)

@@ -1,15 +1,15 @@
-"""How the process gets memory for large CPU tensors: freed blocks are kept for reuse, not handed back.
+"""How the process gets memory for large CPU tensors: optionally, freed blocks are kept for reuse.
 
 glibc's malloc serves a block above its mmap threshold (128 KiB, adapting up to 32 MiB) with a fresh mapping
 and unmaps it when freed, and returns a freed heap top above its trim threshold to the kernel. A network
 allocates tensors of tens to hundreds of MiB per layer, so every one of them is first touched page by page:
 one page fault per 4 KiB. On a 640×480 pair that was a fifth to a third of ASpanFormer's forward and a third
-to nearly a half of a MatchFormer training step (``benchmarks/``; the README's speed section has the figures).
-Raising both thresholds keeps those blocks in the heap, where the next layer reuses them already mapped.
+to nearly a half of a MatchFormer training step (the README's speed section has the figures). Raising both
+thresholds keeps those blocks in the heap, where the next layer reuses them already mapped.
 
-The price: the process keeps its peak heap (measured +11 % peak RSS on a 640×480 training step). Set
-``SCENES_HLOC_MALLOC=system`` to keep the C library's own policy; glibc's ``MALLOC_MMAP_THRESHOLD_`` /
-``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES`` in the environment are left to rule too.
+Opt-in (``SCENES_HLOC_MALLOC=retain``), not the default: a kept block is reused only by a request it can hold,
+and torch's aligned allocations of the *same* size do not fit the block freed before them; with small tensors
+that outlive each large one between them, the heap then grows without bound (``tests/test_memory.py``).
 """
 import ctypes
 import os
@@ -20,17 +20,21 @@ from . import logger
 
 RETAINED_BLOCK_LIMIT = 1 << 30  # blocks up to 1 GiB come from the heap and go back to it
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
-OPT_OUT = "SCENES_HLOC_MALLOC"
-USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
+POLICY_VARIABLE = "SCENES_HLOC_MALLOC"
 
 _applied = None
+
+
+def apply_configured_policy():
+    """The retained heap (``retain_freed_memory``) when ``SCENES_HLOC_MALLOC=retain``, else the C library's
+    own policy; ``load_model`` and the trainer call this. Returns whether the retained heap is in force."""
+    return os.environ.get(POLICY_VARIABLE, "").lower() == "retain" and retain_freed_memory()
 
 
 def retain_freed_memory():
     """Make glibc keep freed blocks up to ``RETAINED_BLOCK_LIMIT`` for reuse (once per process).
 
-    Returns whether the policy is in force: False off glibc (other C libraries keep their own), with
-    ``SCENES_HLOC_MALLOC=system``, or when the environment already sets glibc's malloc thresholds.
+    Returns whether the policy is in force: False off glibc (other C libraries keep their own).
     """
     global _applied
     if _applied is None:
@@ -39,9 +43,8 @@ def retain_freed_memory():
 
 
 def _apply():
-    if os.environ.get(OPT_OUT, "").lower() == "system" or any(name in os.environ for name in USER_SETTINGS):
-        return False
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        logger.warning("%s=retain needs glibc's malloc; keeping this C library's policy", POLICY_VARIABLE)
         return False
     libc = ctypes.CDLL(None)
     applied = bool(libc.mallopt(M_MMAP_THRESHOLD, RETAINED_BLOCK_LIMIT)

@@ -1,4 +1,5 @@
-"""The process keeps freed memory for reuse: a large tensor allocated again is not faulted in page by page."""
+"""The retained heap (``SCENES_HLOC_MALLOC=retain``): a freed large block is reused without page faults, and
+why it is not the default."""
 import os
 import platform
 import subprocess
@@ -6,47 +7,59 @@ import sys
 
 import pytest
 
-# a fresh process per case (the policy is process-wide): minor page faults of allocating and filling a
-# 64 MiB tensor after one of the same size was freed
-FAULTS_SCRIPT = """
-import resource, sys, torch
-from scenes_hloc.memory import retain_freed_memory
-applied = retain_freed_memory() if sys.argv[1] == "retain" else None
-torch.empty(16 << 20).fill_(1.0)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-torch.empty(16 << 20).fill_(1.0)
-print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+# run in a fresh process (the policy is process-wide); prints whether it is in force, then a measurement
+SCRIPT = """
+import ctypes, resource, sys, torch
+from scenes_hloc.memory import apply_configured_policy
+applied = apply_configured_policy()
+faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+if sys.argv[1] == "reuse":  # minor page faults of a 32 MiB tensor allocated after a 64 MiB one was freed
+    torch.empty(16 << 20).fill_(1.0)
+    before = faults()
+    torch.empty(8 << 20).fill_(1.0)
+    print(applied, faults() - before)
+else:  # heap MiB after 40 rounds of a 64 MiB tensor freed while a small one outlives it
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in "arena ordblks smblks hblks hblkhd usmblks fsmblks "
+                    "uordblks fordblks keepcost".split()]
+    libc = ctypes.CDLL(None)
+    libc.mallinfo2.restype = MallInfo2
+    kept = []
+    for _ in range(40):
+        torch.empty(16 << 20).fill_(1.0)
+        kept.append(torch.ones(3))
+    print(applied, libc.mallinfo2().arena >> 20)
 """
-PAGES = (64 << 20) // 4096
+PAGES = (32 << 20) // 4096
 
-needs_glibc = pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-                                 reason="the policy is glibc's malloc thresholds")
-
-
-def faults(mode, **env):
-    environment = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES"))}
-    environment.pop("SCENES_HLOC_MALLOC", None)
-    result = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, mode], capture_output=True, text=True, check=True,
-                            env={**environment, **env})
-    applied, count = result.stdout.split()
-    return applied, int(count)
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+                                reason="the retained heap is glibc's malloc thresholds")
 
 
-@needs_glibc
-def test_a_freed_large_block_is_reused_without_page_faults():
-    assert faults("default")[1] > PAGES // 2  # the C library's own policy: a fresh mapping, faulted in
-    applied, count = faults("retain")
-    assert applied == "True" and count < PAGES // 20
+def run(measure, policy=None):
+    environment = {k: v for k, v in os.environ.items() if k != "SCENES_HLOC_MALLOC"}
+    if policy is not None:
+        environment["SCENES_HLOC_MALLOC"] = policy
+    result = subprocess.run([sys.executable, "-c", SCRIPT, measure], capture_output=True, text=True, check=True,
+                            env=environment)
+    applied, value = result.stdout.split()
+    return applied, int(value)
 
 
-@needs_glibc
-@pytest.mark.parametrize("env", [{"SCENES_HLOC_MALLOC": "system"}, {"MALLOC_TRIM_THRESHOLD_": "131072"}])
-def test_the_opt_out_and_the_users_own_malloc_settings_keep_the_system_policy(env):
-    applied, count = faults("retain", **env)
-    assert applied == "False" and count > PAGES // 2
+def test_the_retained_heap_reuses_a_freed_block_without_page_faults():
+    applied, faults = run("reuse")
+    assert applied == "False" and faults > PAGES // 2  # the default: a fresh mapping, faulted in
+    applied, faults = run("reuse", "retain")
+    assert applied == "True" and faults < PAGES // 20
 
 
-def test_loading_a_matcher_applies_the_policy(monkeypatch):
+def test_why_it_is_opt_in_the_heap_grows_when_same_size_blocks_cannot_reuse_their_predecessors():
+    assert run("growth")[1] < 1024  # the default: freed blocks are unmapped
+    applied, heap_mib = run("growth", "retain")
+    assert applied == "True" and heap_mib > 2048  # 40 x 64 MiB kept and not reused
+
+
+def test_loading_a_matcher_applies_the_configured_policy_once(monkeypatch):
     from scenes_hloc import memory
     from scenes_hloc.models import load_model
 
@@ -54,5 +67,8 @@ def test_loading_a_matcher_applies_the_policy(monkeypatch):
     monkeypatch.setattr(memory, "_applied", None)
     monkeypatch.setattr(memory, "_apply", lambda: calls.append(1) or True)
     load_model({"name": "sift"})
+    assert calls == []  # not asked for
+    monkeypatch.setenv("SCENES_HLOC_MALLOC", "retain")
     load_model({"name": "sift"})
-    assert calls == [1]  # once per process
+    load_model({"name": "sift"})
+    assert calls == [1]

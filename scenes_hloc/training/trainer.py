@@ -35,7 +35,7 @@ from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
 from ..io.supervision import read_supervision
 from ..losses import aspan_flow, correspondence, epipolar, keypoint_epipolar
-from ..memory import retain_freed_memory
+from ..memory import apply_configured_policy
 from ..models import ARCHITECTURES, SPARSE_TRAINABLE, architecture, get_conf, is_sparse_trainable
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..models.wrapper import autocast as precision_autocast
@@ -293,10 +293,10 @@ class MixtureBatches(torch.utils.data.Sampler):
 
 
 def build_network(conf):
-    """(raw network, arch, variant) of the conf's matcher, with the base weights if given; the process keeps
-    its freed memory for reuse from here on (``memory.retain_freed_memory``: a training step's tensors would
-    otherwise cost a page fault per 4 KiB)."""
-    retain_freed_memory()
+    """(raw network, arch, variant) of the conf's matcher, with the base weights if given; with
+    ``SCENES_HLOC_MALLOC=retain`` the process keeps freed memory for reuse from here on
+    (``memory.apply_configured_policy``)."""
+    apply_configured_policy()
     matcher = get_conf(conf["model"]["conf"])["model"]
     if matcher["name"] in SPARSE_TRAINABLE:
         from ..models import lightglue_peers
