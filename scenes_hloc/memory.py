@@ -42,8 +42,13 @@ def retain_freed_memory():
     return _applied
 
 
+def is_glibc():
+    """Whether this process allocates through glibc's malloc, the one whose thresholds are set here."""
+    return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+
+
 def _apply():
-    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+    if not is_glibc():
         logger.warning("%s=retain needs glibc's malloc; keeping this C library's policy", POLICY_VARIABLE)
         return False
     libc = ctypes.CDLL(None)

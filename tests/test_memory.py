@@ -1,11 +1,12 @@
 """The retained heap (``SCENES_HLOC_MALLOC=retain``): a freed large block is reused without page faults, and
 why it is not the default."""
 import os
-import platform
 import subprocess
 import sys
 
 import pytest
+
+from scenes_hloc import memory
 
 # run in a fresh process (the policy is process-wide); prints whether it is in force, then a measurement
 SCRIPT = """
@@ -32,8 +33,7 @@ else:  # heap MiB after 40 rounds of a 64 MiB tensor freed while a small one out
 """
 PAGES = (32 << 20) // 4096
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-                                reason="the retained heap is glibc's malloc thresholds")
+pytestmark = pytest.mark.skipif(not memory.is_glibc(), reason="the retained heap is glibc's malloc thresholds")
 
 
 def run(measure, policy=None):
@@ -60,7 +60,6 @@ def test_why_it_is_opt_in_the_heap_grows_when_same_size_blocks_cannot_reuse_thei
 
 
 def test_loading_a_matcher_applies_the_configured_policy_once(monkeypatch):
-    from scenes_hloc import memory
     from scenes_hloc.models import load_model
 
     calls = []
