@@ -21,14 +21,19 @@ from . import logger
 RETAINED_BLOCK_LIMIT = 1 << 30  # blocks up to 1 GiB come from the heap and go back to it
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
 POLICY_VARIABLE = "SCENES_HLOC_MALLOC"
+POLICIES = ("system", "retain")
 
 _applied = None
 
 
 def apply_configured_policy():
-    """The retained heap (``retain_freed_memory``) when ``SCENES_HLOC_MALLOC=retain``, else the C library's
-    own policy; ``load_model`` and the trainer call this. Returns whether the retained heap is in force."""
-    return os.environ.get(POLICY_VARIABLE, "").lower() == "retain" and retain_freed_memory()
+    """The retained heap (``retain_freed_memory``) when ``SCENES_HLOC_MALLOC=retain``, the C library's own
+    policy when it is unset or ``system``; ``load_model`` and the trainer call this. Returns whether the
+    retained heap is in force; any other value is a ValueError (a typo must not silently keep the default)."""
+    policy = os.environ.get(POLICY_VARIABLE, "system").lower()
+    if policy not in POLICIES:
+        raise ValueError(f"{POLICY_VARIABLE}='{os.environ[POLICY_VARIABLE]}': expected one of {', '.join(POLICIES)}")
+    return policy == "retain" and retain_freed_memory()
 
 
 def retain_freed_memory():

@@ -71,3 +71,11 @@ def test_loading_a_matcher_applies_the_configured_policy_once(monkeypatch):
     load_model({"name": "sift"})
     load_model({"name": "sift"})
     assert calls == [1]
+
+
+def test_an_unknown_policy_is_refused_naming_the_variable_and_the_choices(monkeypatch):
+    monkeypatch.setenv("SCENES_HLOC_MALLOC", "retian")
+    with pytest.raises(ValueError, match=r"SCENES_HLOC_MALLOC='retian': expected one of system, retain"):
+        memory.apply_configured_policy()
+    monkeypatch.setenv("SCENES_HLOC_MALLOC", "system")
+    assert memory.apply_configured_policy() is False
