@@ -22,6 +22,7 @@ import torch
 
 from scenes_hloc.data.pairs_dataset import PairDataset
 from scenes_hloc.io.colmap import write_posed_model
+from scenes_hloc.memory import IN_FORCE as MEMORY_POLICY
 from scenes_hloc.models import get_conf, is_sparse_trainable
 from scenes_hloc.models.wrapper import autocast, bf16_is_native
 from scenes_hloc.training import trainer
@@ -99,7 +100,8 @@ def main():
     torch.manual_seed(0)
     native = bf16_is_native("cpu")
     precisions = [p for p in args.precisions if p == "fp32" or native]
-    print(f"CPU, {args.threads} threads, batch {args.batch_size}, median of {args.steps} steps; bf16 native: {native}")
+    print(f"CPU, {args.threads} threads, batch {args.batch_size}, median of {args.steps} steps; bf16 native: {native}; "
+          f"memory policy {MEMORY_POLICY}")
     print("\n| conf | input | precision | SCENES step (s) | BatchNorm-only step (s) |\n|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         collection = Path(tmp)

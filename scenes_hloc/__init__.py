@@ -12,7 +12,8 @@ if not logger.handlers:
     logger.setLevel(logging.INFO)
     logger.propagate = False
 
+from . import memory  # noqa: E402  before anything allocates a tensor: it sets torch's huge-page switch
 from .hloc_plugin import register_with_hloc  # noqa: E402
 
-__all__ = ["__version__", "logger", "register_with_hloc"]
+__all__ = ["__version__", "logger", "memory", "register_with_hloc"]
 del zlib  # loaded is all it is for

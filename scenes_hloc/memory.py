@@ -1,58 +1,105 @@
-"""How the process gets memory for large CPU tensors: optionally, freed blocks are kept for reuse.
+"""How the process gets memory for large CPU tensors; applied once, when the package is imported.
 
 glibc's malloc serves a block above its mmap threshold (128 KiB, adapting up to 32 MiB) with a fresh mapping
-and unmaps it when freed, and returns a freed heap top above its trim threshold to the kernel. A network
-allocates tensors of tens to hundreds of MiB per layer, so every one of them is first touched page by page:
-one page fault per 4 KiB. On a 640×480 pair that was a fifth to a third of ASpanFormer's forward and a third
-to nearly a half of a MatchFormer training step (the README's speed section has the figures). Raising both
-thresholds keeps those blocks in the heap, where the next layer reuses them already mapped.
+and unmaps it when freed. A network allocates tensors of tens to hundreds of MiB per layer, so every one of
+them is first touched page by page: one page fault per 4 KiB, two million in one ASpanFormer forward at
+640×480. ``SCENES_HLOC_MALLOC`` chooses what the package does about it:
 
-Opt-in (``SCENES_HLOC_MALLOC=retain``), not the default: a kept block is reused only by a request it can hold,
-and torch's aligned allocations of the *same* size do not fit the block freed before them; with small tensors
-that outlive each large one between them, the heap then grows without bound (``tests/test_memory.py``).
+- ``hugepages`` (the default): torch's CPU allocator advises the kernel to back each block of 2 MiB or more
+  with transparent huge pages (torch's own switch ``THP_MEM_ALLOC_ENABLE``, which torch reads at its first
+  allocation; hence the package sets it on import). 512 times fewer faults; blocks are still unmapped when
+  freed, so memory use stays glibc's. The kernel still zeroes every fresh page, which ``retain`` avoids.
+  A ``THP_MEM_ALLOC_ENABLE`` already in the environment is left as it is.
+- ``retain`` (opt-in): glibc keeps freed blocks up to 1 GiB in its heap (``mallopt``), where the next layer
+  reuses them already mapped. Not the default: a kept block is reused only by a request it can hold, and
+  torch's aligned allocations of the *same* size do not fit the block freed before them; with small tensors
+  that outlive each large one between them, the heap then grows without bound (``tests/test_memory.py``).
+- ``system``: neither.
+
+The README's speed section has the measured effect of each.
 """
 import ctypes
 import os
 import platform
+import re
 import sys
+
+import torch
 
 from . import logger
 
-RETAINED_BLOCK_LIMIT = 1 << 30  # blocks up to 1 GiB come from the heap and go back to it
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
 POLICY_VARIABLE = "SCENES_HLOC_MALLOC"
-POLICIES = ("system", "retain")
+POLICIES = ("hugepages", "retain", "system")
+TORCH_HUGE_PAGES_VARIABLE = "THP_MEM_ALLOC_ENABLE"
+TORCH_HUGE_PAGE_BLOCK = 2 << 20  # torch advises huge pages for blocks of this size and larger
+KERNEL_HUGE_PAGES = "/sys/kernel/mm/transparent_hugepage/enabled"
+RETAINED_BLOCK_LIMIT = 1 << 30  # under ``retain`` blocks up to 1 GiB come from the heap and go back to it
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
+MAPPING = re.compile(r"([0-9a-f]+)-([0-9a-f]+) ")  # an /proc/self/smaps header line: start-end of a mapping
 
-_applied = None
+
+def configured_policy():
+    """``SCENES_HLOC_MALLOC``'s value, ``hugepages`` when unset or empty; any other value than ``POLICIES`` is a
+    ValueError (a typo must not silently keep the default)."""
+    policy = (os.environ.get(POLICY_VARIABLE) or POLICIES[0]).lower()
+    if policy not in POLICIES:
+        raise ValueError(f"{POLICY_VARIABLE}='{os.environ[POLICY_VARIABLE]}': expected one of {', '.join(POLICIES)}")
+    return policy
 
 
 def apply_configured_policy():
-    """The retained heap (``retain_freed_memory``) when ``SCENES_HLOC_MALLOC=retain``, the C library's own
-    policy when it is unset or ``system``; ``load_model`` and the trainer call this. Returns whether the
-    retained heap is in force; any other value is a ValueError (a typo must not silently keep the default)."""
-    policy = os.environ.get(POLICY_VARIABLE, "system").lower()
-    if policy not in POLICIES:
-        raise ValueError(f"{POLICY_VARIABLE}='{os.environ[POLICY_VARIABLE]}': expected one of {', '.join(POLICIES)}")
-    return policy == "retain" and retain_freed_memory()
+    """Apply ``configured_policy()`` to this process; returns the policy in force (``system`` where the
+    configured one cannot act here, with a warning when it should have)."""
+    policy = configured_policy()
+    if policy == "hugepages" and request_huge_pages():
+        return policy
+    if policy == "retain" and retain_freed_memory():
+        return policy
+    return "system"
+
+
+def request_huge_pages():
+    """Switch torch's huge-page advice on unless the environment says otherwise; returns whether a fresh
+    large tensor now gets it. Off Linux, or with the kernel's transparent huge pages off, there is nothing to
+    ask for."""
+    if kernel_huge_page_mode() in (None, "never"):
+        return False
+    if os.environ.setdefault(TORCH_HUGE_PAGES_VARIABLE, "1") != "1":
+        return False  # the user's own choice
+    probe = torch.empty(TORCH_HUGE_PAGE_BLOCK, dtype=torch.uint8)  # held: freed, its mapping would be gone
+    if not _advised_huge_pages(probe.data_ptr()):
+        logger.warning("large tensors keep costing page faults: torch allocated memory before scenes_hloc was "
+                       "imported, so it did not see %s=1 (import scenes_hloc first, or set it in the environment)",
+                       TORCH_HUGE_PAGES_VARIABLE)
+        return False
+    return True
+
+
+def kernel_huge_page_mode():
+    """The kernel's transparent huge page mode (``always``, ``madvise`` or ``never``), None where it has none."""
+    try:
+        with open(KERNEL_HUGE_PAGES) as modes:
+            return re.search(r"\[(\w+)\]", modes.read()).group(1)
+    except OSError:
+        return None
+
+
+def _advised_huge_pages(address):
+    """Whether the mapping holding ``address`` carries the kernel's huge-page advice (VmFlags ``hg``)."""
+    inside = False
+    with open("/proc/self/smaps") as smaps:
+        for line in smaps:
+            mapping = MAPPING.match(line)
+            if mapping:
+                inside = int(mapping.group(1), 16) <= address < int(mapping.group(2), 16)
+            elif inside and line.startswith("VmFlags:"):
+                return "hg" in line.split()[1:]
+    return False
 
 
 def retain_freed_memory():
-    """Make glibc keep freed blocks up to ``RETAINED_BLOCK_LIMIT`` for reuse (once per process).
-
-    Returns whether the policy is in force: False off glibc (other C libraries keep their own).
-    """
-    global _applied
-    if _applied is None:
-        _applied = _apply()
-    return _applied
-
-
-def is_glibc():
-    """Whether this process allocates through glibc's malloc, the one whose thresholds are set here."""
-    return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
-
-
-def _apply():
+    """Make glibc keep freed blocks up to ``RETAINED_BLOCK_LIMIT`` for reuse; returns whether it is in force
+    (False off glibc: other C libraries keep their own policy)."""
     if not is_glibc():
         logger.warning("%s=retain needs glibc's malloc; keeping this C library's policy", POLICY_VARIABLE)
         return False
@@ -62,3 +109,11 @@ def _apply():
     if not applied:
         logger.warning("glibc refused the malloc thresholds; large tensors keep costing page faults")
     return applied
+
+
+def is_glibc():
+    """Whether this process allocates through glibc's malloc, the one whose thresholds ``retain`` sets."""
+    return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+
+
+IN_FORCE = apply_configured_policy()  # once per process, on the package's import: before torch allocates

@@ -35,7 +35,6 @@ from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
 from ..io.supervision import read_supervision
 from ..losses import aspan_flow, correspondence, epipolar, keypoint_epipolar
-from ..memory import apply_configured_policy
 from ..models import ARCHITECTURES, SPARSE_TRAINABLE, architecture, get_conf, is_sparse_trainable
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..models.wrapper import autocast as precision_autocast
@@ -293,10 +292,7 @@ class MixtureBatches(torch.utils.data.Sampler):
 
 
 def build_network(conf):
-    """(raw network, arch, variant) of the conf's matcher, with the base weights if given; with
-    ``SCENES_HLOC_MALLOC=retain`` the process keeps freed memory for reuse from here on
-    (``memory.apply_configured_policy``)."""
-    apply_configured_policy()
+    """(raw network, arch, variant) of the conf's matcher, with the base weights if given."""
     matcher = get_conf(conf["model"]["conf"])["model"]
     if matcher["name"] in SPARSE_TRAINABLE:
         from ..models import lightglue_peers
