@@ -2,7 +2,7 @@
 
 glibc's malloc serves a block above its mmap threshold (128 KiB, adapting up to 32 MiB) with a fresh mapping
 and unmaps it when freed. A network allocates tensors of tens to hundreds of MiB per layer, so every one of
-them is first touched page by page: one page fault per 4 KiB, two million in one ASpanFormer forward at
+them is first touched page by page: one page fault per 4 KiB, one to two million in an ASpanFormer forward at
 640×480. ``SCENES_HLOC_MALLOC`` chooses what the package does about it:
 
 - ``hugepages`` (the default): torch's CPU allocator advises the kernel to back each block of 2 MiB or more
