@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-from scenes_hloc.memory import IN_FORCE as MEMORY_POLICY
+from scenes_hloc.memory import apply_configured_policy
 from scenes_hloc.models import PACKAGED_WEIGHTS, default_device
 from scenes_hloc.models.matchformer import VARIANTS, Matcher
 from scenes_hloc.models.wrapper import bf16_is_native
@@ -151,6 +151,7 @@ def common_arguments(parser):
 
 def start_report(args):
     """Device set-up and table header; returns (device, pair, matmul peaks)."""
+    policy = apply_configured_policy()  # as load_model does, before anything large is allocated
     device = default_device(args.device)
     torch.set_num_threads(args.threads)
     pair = test_pair(device)
@@ -162,7 +163,7 @@ def start_report(args):
         peaks["bf16"] = peaks["fp32"]
         fast = "bf16 not native (fast mode = fp32)"
     print(f"device {device} ({torch.get_num_threads()} threads), torch {torch.__version__}, pair {WIDTH}x{HEIGHT}; "
-          f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, {fast}; memory policy {MEMORY_POLICY}")
+          f"matmul peak fp32 {peaks['fp32']:.0f} GFLOP/s, {fast}; memory policy {policy}")
     print(f"{'variant':<12} {'weights':<8} {'mode':<5} {'params':>11} {'GFLOP':>7} {'time s':>7} "
           f"{'GFLOP/s':>8} {'% peak':>7} {'+mem MiB':>9} {'matches':>8} {'agree':>6}")
     return device, pair, peaks

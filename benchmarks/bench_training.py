@@ -22,7 +22,7 @@ import torch
 
 from scenes_hloc.data.pairs_dataset import PairDataset
 from scenes_hloc.io.colmap import write_posed_model
-from scenes_hloc.memory import IN_FORCE as MEMORY_POLICY
+from scenes_hloc.memory import apply_configured_policy
 from scenes_hloc.models import get_conf, is_sparse_trainable
 from scenes_hloc.models.wrapper import autocast, bf16_is_native
 from scenes_hloc.training import trainer
@@ -96,12 +96,13 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--profile", action="store_true", help="print the top operators of one SCENES step")
     args = parser.parse_args()
+    policy = apply_configured_policy()  # as the trainer does, before anything large is allocated
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     native = bf16_is_native("cpu")
     precisions = [p for p in args.precisions if p == "fp32" or native]
     print(f"CPU, {args.threads} threads, batch {args.batch_size}, median of {args.steps} steps; bf16 native: {native}; "
-          f"memory policy {MEMORY_POLICY}")
+          f"memory policy {policy}")
     print("\n| conf | input | precision | SCENES step (s) | BatchNorm-only step (s) |\n|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         collection = Path(tmp)

@@ -12,8 +12,10 @@ if not logger.handlers:
     logger.setLevel(logging.INFO)
     logger.propagate = False
 
-from . import memory  # noqa: E402  before anything allocates a tensor: it sets torch's huge-page switch
+from . import memory  # noqa: E402
 from .hloc_plugin import register_with_hloc  # noqa: E402
 
-__all__ = ["__version__", "logger", "memory", "register_with_hloc"]
+memory.prepare()  # before torch allocates anything: it reads its huge-page switch then
+
+__all__ = ["__version__", "logger", "register_with_hloc"]
 del zlib  # loaded is all it is for

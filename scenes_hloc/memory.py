@@ -1,14 +1,15 @@
-"""How the process gets memory for large CPU tensors; applied once, when the package is imported.
+"""How the process gets memory for large CPU tensors.
 
 glibc's malloc serves a block above its mmap threshold (128 KiB, adapting up to 32 MiB) with a fresh mapping
 and unmaps it when freed. A network allocates tensors of tens to hundreds of MiB per layer, so every one of
 them is first touched page by page: one page fault per 4 KiB, one to two million in an ASpanFormer forward at
-640×480. ``SCENES_HLOC_MALLOC`` chooses what the package does about it:
+640×480. ``SCENES_HLOC_MALLOC`` chooses what the package does about it (``apply_configured_policy``, called by
+``load_model``, the trainer and the benchmarks):
 
 - ``hugepages`` (the default): torch's CPU allocator advises the kernel to back each block of 2 MiB or more
   with transparent huge pages (torch's own switch ``THP_MEM_ALLOC_ENABLE``, which torch reads at its first
-  allocation; hence the package sets it on import). 512 times fewer faults; blocks are still unmapped when
-  freed, so memory use stays glibc's. The kernel still zeroes every fresh page, which ``retain`` avoids.
+  allocation; hence ``prepare``, on the package's import, sets it). 512 times fewer faults; blocks are still
+  unmapped when freed, so memory use stays glibc's. The kernel still zeroes every fresh page, which ``retain`` avoids.
   A ``THP_MEM_ALLOC_ENABLE`` already in the environment is left as it is.
 - ``retain`` (opt-in): glibc keeps freed blocks up to 1 GiB in its heap (``mallopt``), where the next layer
   reuses them already mapped. Not the default: a kept block is reused only by a request it can hold, and
@@ -19,12 +20,11 @@ them is first touched page by page: one page fault per 4 KiB, one to two million
 The README's speed section has the measured effect of each.
 """
 import ctypes
+import functools
 import os
 import platform
 import re
 import sys
-
-import torch
 
 from . import logger
 
@@ -47,25 +47,37 @@ def configured_policy():
     return policy
 
 
+def prepare():
+    """Set torch's huge-page switch for the default policy, unless the environment has it; the package's
+    import calls this, without importing torch: torch reads the switch at its first allocation, and importing
+    scenes_hloc stays light."""
+    if os.environ.get(POLICY_VARIABLE, "").lower() in ("", "hugepages") and huge_pages_available():
+        os.environ.setdefault(TORCH_HUGE_PAGES_VARIABLE, "1")
+
+
+@functools.lru_cache(maxsize=None)
 def apply_configured_policy():
-    """Apply ``configured_policy()`` to this process; returns the policy in force (``system`` where the
-    configured one cannot act here, with a warning when it should have)."""
+    """Apply ``configured_policy()`` to this process, once; returns the policy in force (``system`` where the
+    configured one cannot act here, with a warning where it should have)."""
     policy = configured_policy()
-    if policy == "hugepages" and request_huge_pages():
+    if policy == "hugepages" and huge_pages_in_force():
         return policy
     if policy == "retain" and retain_freed_memory():
         return policy
     return "system"
 
 
-def request_huge_pages():
-    """Switch torch's huge-page advice on unless the environment says otherwise; returns whether a fresh
-    large tensor now gets it. Off Linux, or with the kernel's transparent huge pages off, there is nothing to
-    ask for."""
-    if kernel_huge_page_mode() in (None, "never"):
-        return False
-    if os.environ.setdefault(TORCH_HUGE_PAGES_VARIABLE, "1") != "1":
-        return False  # the user's own choice
+def huge_pages_available():
+    """Whether the kernel backs advised memory with transparent huge pages (mode ``always`` or ``madvise``)."""
+    return kernel_huge_page_mode() not in (None, "never")
+
+
+def huge_pages_in_force():
+    """Whether a fresh large tensor gets the huge-page advice; warns where ``prepare`` came too late."""
+    import torch
+
+    if not huge_pages_available() or os.environ.get(TORCH_HUGE_PAGES_VARIABLE) != "1":
+        return False  # nothing to ask the kernel for, or the user's own choice
     probe = torch.empty(TORCH_HUGE_PAGE_BLOCK, dtype=torch.uint8)  # held: freed, its mapping would be gone
     if not _advised_huge_pages(probe.data_ptr()):
         logger.warning("large tensors keep costing page faults: torch allocated memory before scenes_hloc was "
@@ -115,5 +127,3 @@ def is_glibc():
     """Whether this process allocates through glibc's malloc, the one whose thresholds ``retain`` sets."""
     return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 
-
-IN_FORCE = apply_configured_policy()  # once per process, on the package's import: before torch allocates

@@ -15,8 +15,9 @@ import ctypes, resource, sys
 if sys.argv[1] == "late":  # torch allocates before the package is imported
     import torch
     torch.empty(4 << 20)
-from scenes_hloc.memory import IN_FORCE
+from scenes_hloc.memory import apply_configured_policy
 import torch
+IN_FORCE = apply_configured_policy()  # as load_model and the trainer do
 faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 if sys.argv[1] in ("fresh", "late"):  # minor page faults of a fresh 32 MiB tensor
     before = faults()
@@ -90,6 +91,21 @@ def test_why_the_retained_heap_is_opt_in_it_grows_when_same_size_blocks_cannot_r
     assert run("growth", "system")[1] < 1024
     in_force, heap_mib, _ = run("growth", "retain")
     assert in_force == "retain" and heap_mib > 2048  # 40 x 64 MiB kept and not reused
+
+
+def test_loading_a_matcher_applies_the_configured_policy_once(monkeypatch):
+    from scenes_hloc.models import load_model
+
+    calls = []
+    monkeypatch.setenv("SCENES_HLOC_MALLOC", "retain")
+    monkeypatch.setattr(memory, "retain_freed_memory", lambda: calls.append(1) or True)
+    memory.apply_configured_policy.cache_clear()
+    try:
+        load_model({"name": "sift"})
+        load_model({"name": "sift"})
+        assert calls == [1] and memory.apply_configured_policy() == "retain"
+    finally:
+        memory.apply_configured_policy.cache_clear()  # this process's policy was never applied for real
 
 
 def test_an_unknown_policy_is_refused_naming_the_variable_and_the_choices(monkeypatch):

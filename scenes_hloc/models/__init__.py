@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from ..memory import apply_configured_policy
 
 # the detector-free architectures: model name -> module following the contract of ``models.wrapper``
 # (trainable by SCENES, matched by match_dense; each module's CONFS join the registry)
@@ -139,7 +140,9 @@ def get_conf(name_or_conf, **model_overrides):
 
 
 def load_model(model_conf, device=None):
-    """Instantiate the matcher of ``model_conf["name"]`` in eval mode on ``device``."""
+    """Instantiate the matcher of ``model_conf["name"]`` in eval mode on ``device``, in a process whose memory
+    policy is applied (``memory.apply_configured_policy``)."""
+    apply_configured_policy()
     name = model_conf.get("name")
     if name not in MODEL_MODULES:
         raise KeyError(f"Unknown matcher model '{name}'; available: {', '.join(sorted(MODEL_MODULES))}")

@@ -35,6 +35,7 @@ from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
 from ..io.supervision import read_supervision
 from ..losses import aspan_flow, correspondence, epipolar, keypoint_epipolar
+from ..memory import apply_configured_policy
 from ..models import ARCHITECTURES, SPARSE_TRAINABLE, architecture, get_conf, is_sparse_trainable
 from ..models.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint
 from ..models.wrapper import autocast as precision_autocast
@@ -292,7 +293,9 @@ class MixtureBatches(torch.utils.data.Sampler):
 
 
 def build_network(conf):
-    """(raw network, arch, variant) of the conf's matcher, with the base weights if given."""
+    """(raw network, arch, variant) of the conf's matcher, with the base weights if given, in a process whose
+    memory policy is applied (``memory.apply_configured_policy``)."""
+    apply_configured_policy()
     matcher = get_conf(conf["model"]["conf"])["model"]
     if matcher["name"] in SPARSE_TRAINABLE:
         from ..models import lightglue_peers
