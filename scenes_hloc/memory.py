@@ -41,7 +41,7 @@ MAPPING = re.compile(r"([0-9a-f]+)-([0-9a-f]+) ")  # an /proc/self/smaps header 
 def configured_policy():
     """``SCENES_HLOC_MALLOC``'s value, ``hugepages`` when unset or empty; any other value than ``POLICIES`` is a
     ValueError (a typo must not silently keep the default)."""
-    policy = (os.environ.get(POLICY_VARIABLE) or POLICIES[0]).lower()
+    policy = _named_policy()
     if policy not in POLICIES:
         raise ValueError(f"{POLICY_VARIABLE}='{os.environ[POLICY_VARIABLE]}': expected one of {', '.join(POLICIES)}")
     return policy
@@ -51,8 +51,12 @@ def prepare():
     """Set torch's huge-page switch for the default policy, unless the environment has it; the package's
     import calls this, without importing torch: torch reads the switch at its first allocation, and importing
     scenes_hloc stays light."""
-    if os.environ.get(POLICY_VARIABLE, "").lower() in ("", "hugepages") and huge_pages_available():
+    if _named_policy() == "hugepages" and huge_pages_available():  # a bad name is refused when applied
         os.environ.setdefault(TORCH_HUGE_PAGES_VARIABLE, "1")
+
+
+def _named_policy():
+    return (os.environ.get(POLICY_VARIABLE) or POLICIES[0]).lower()
 
 
 @functools.lru_cache(maxsize=None)
@@ -126,4 +130,3 @@ def retain_freed_memory():
 def is_glibc():
     """Whether this process allocates through glibc's malloc, the one whose thresholds ``retain`` sets."""
     return sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
-

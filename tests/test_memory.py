@@ -41,7 +41,7 @@ else:  # heap MiB after 40 rounds of a 64 MiB tensor freed while a small one out
     print(IN_FORCE, libc.mallinfo2().arena >> 20)
 """
 PAGES = (32 << 20) // 4096
-HUGE_PAGES = memory.kernel_huge_page_mode() not in (None, "never")
+HUGE_PAGES = memory.huge_pages_available()
 
 pytestmark = pytest.mark.skipif(not memory.is_glibc(), reason="measured through glibc's malloc and Linux's /proc")
 
