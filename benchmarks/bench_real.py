@@ -27,8 +27,8 @@ from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.viz import plot_bars
 
-DEFAULT_CONFS = ["sift", "scenes", "scenes_base", "scenes_synth_drone", "xfeat", "xfeat+lighterglue", "disk+lightglue",
-                 "aliked+lightglue"]
+DEFAULT_CONFS = ["sift", "scenes", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat", "xfeat+lighterglue",
+                 "disk+lightglue", "aliked+lightglue"]
 
 
 def score(folder, name, weights, args):

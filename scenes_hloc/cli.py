@@ -114,6 +114,12 @@ def _prepare_posed_sequence(args):
     print(f"Wrote the posed sequence collection to {output}")
 
 
+def _prepare_image_sequence(args):
+    from .data import image_sequence
+    output = image_sequence.main(args.collection, args.source, args.output, device=args.device)
+    print(f"Wrote the image sequence with its teacher's F to {output}")
+
+
 def _prepare_photo_planes(args):
     from .data import photo_planes
     overrides = {k: v for k, v in (("views_per_photo", args.views), ("seed", args.seed),
@@ -357,6 +363,19 @@ def build_parser():
     prep.add_argument("--output", type=Path, required=True)
     prep.add_argument("--collection", choices=sorted(posed_sequence.confs), default="visp_castle")
     prep.set_defaults(run=_prepare_posed_sequence)
+
+    from .data import image_sequence
+    prep = commands.add_parser(
+        "prepare-image-sequence", help="an unposed image sequence -> frame pairs with a teacher's F (real multi-view "
+                                       "pairs for pre-training)",
+        description="Write the frames with pairs a few frames apart, F per pair from a shipped matcher's matches, "
+                    "the last frames held out for validation (README: pre-training on real multi-view pairs).")
+    prep.add_argument("--source", type=Path, required=True,
+                      help="folder of the sequence (visp_cube: the ViSP-images folder of visp-images-data)")
+    prep.add_argument("--output", type=Path, required=True)
+    prep.add_argument("--collection", choices=sorted(image_sequence.confs), default="visp_cube")
+    prep.add_argument("--device", help="torch device of the teacher (default: cuda if available, else cpu)")
+    prep.set_defaults(run=_prepare_image_sequence)
 
     planes = commands.add_parser(
         "prepare-photo-planes",

@@ -60,9 +60,18 @@ confs = {
     },
     # the base after a third stage on the rooms and on photo planes (scikit-image's photographs seen as textured
     # planes, configs/pretrain_scenes_photo.yaml): better than the base on both validation sets (held-out
-    # photographs' planes, the validation room), so it is the default below
+    # photographs' planes, the validation room)
     "scenes_photo": {
         "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_photo.pt"),
+                  "min_long_side": 960},
+        "preprocessing": {"grayscale": True, "resize_max": 960},
+    },
+    # scenes_photo after a fourth stage that adds real multi-view pairs without poses: frames of ViSP's hand-held
+    # cube sequence, F from aliked+lightglue's matches (SCENES' epipolar losses), beside the rooms and planes
+    # (configs/pretrain_scenes_real.yaml): the best of scenes_photo, this stage and its control without the
+    # sequence on the validation sets (benchmarks/bench_pretraining.py), so it is the default below
+    "scenes_real": {
+        "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_real.pt"),
                   "min_long_side": 960},
         "preprocessing": {"grayscale": True, "resize_max": 960},
     },
@@ -95,7 +104,7 @@ confs = {
 }
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
 # fine-tune (on real photographs the base beats the drone-hall specialist: benchmarks/bench_real.py)
-confs["scenes"] = copy.deepcopy(confs["scenes_photo"])
+confs["scenes"] = copy.deepcopy(confs["scenes_real"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:

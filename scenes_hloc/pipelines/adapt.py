@@ -133,15 +133,6 @@ def pose_supervision(model, pairs, output):
     return output
 
 
-def teacher_matcher(teacher):
-    """The teacher's registry conf at the teacher's long side."""
-    matcher = get_conf(teacher["conf"], weights=teacher["weights"])
-    matcher["preprocessing"]["resize_max"] = teacher["long_side"]
-    if "min_long_side" in matcher["model"]:  # the learned models upsample small images to their run size
-        matcher["model"]["min_long_side"] = teacher["long_side"]
-    return matcher
-
-
 def supervise(conf, image_dir, pairs, output, teacher, model=None, device=None):
     """{pair: F} of the accepted pairs of a pairs file (also in the supervision h5 ``output``), from poses or
     from the teacher."""
@@ -150,7 +141,7 @@ def supervise(conf, image_dir, pairs, output, teacher, model=None, device=None):
             pose_supervision(model, pairs, output)
         distributed.barrier()
     else:
-        bootstrap.main(conf["bootstrap"], teacher_matcher(teacher), image_dir, pairs, output, device=device)
+        bootstrap.main(conf["bootstrap"], bootstrap.teacher_matcher(teacher), image_dir, pairs, output, device=device)
     return read_supervision(output)
 
 

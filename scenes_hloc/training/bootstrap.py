@@ -29,6 +29,15 @@ confs = {
 }
 
 
+def teacher_matcher(teacher):
+    """The registry conf of a teacher ({"conf", "weights", "long_side"}) matching at its long side."""
+    matcher = get_conf(teacher["conf"], weights=teacher["weights"])
+    matcher["preprocessing"]["resize_max"] = teacher["long_side"]
+    if "min_long_side" in matcher["model"]:  # the learned models upsample small images to their run size
+        matcher["model"]["min_long_side"] = teacher["long_side"]
+    return matcher
+
+
 def estimate_fundamental(kpts0, kpts1, threshold=0.5, confidence=0.99999):
     """(F [3, 3] or None, inlier mask [M] bool) from matches [M, 2] with OpenCV's RANSAC."""
     none = np.zeros(len(kpts0), bool)
