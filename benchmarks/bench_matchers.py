@@ -11,12 +11,14 @@ over the pairs of matching alone (resizing and the network; not image reading, R
 leaving out the first pair, which warms the model up, when there are more.
 """
 import argparse
+import json
 import statistics
 import time
 
 import torch
 
 from scenes_hloc import evaluate
+from scenes_hloc.io import atomic_write
 from scenes_hloc.models import confs, get_conf, load_model
 
 
@@ -58,6 +60,20 @@ def run(name, images, model, pairs, weights, device, epi_threshold=5e-4):
     finally:
         evaluate.match_image_pair = timer.match_image_pair
     return results, timer.per_pair()
+
+
+def cached_summary(cache, weights, measure):
+    """The summary JSON in ``cache`` when it was measured with ``weights``, else ``measure()``'s, stored there with
+    them (scores of other weights are measured again)."""
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached["weights"] == weights:
+            return cached
+    summary = {**measure(), "weights": weights}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(cache) as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
+    return summary
 
 
 def parse_weights(items):

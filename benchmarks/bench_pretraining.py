@@ -15,12 +15,12 @@ guard). Every model runs with the registry conf ``--conf`` and its own weights. 
 ``results.md`` and ``results.png``.
 """
 import argparse
-import json
 from pathlib import Path
 
+from bench_matchers import cached_summary
 from scenes_hloc import evaluate
 from scenes_hloc.io import atomic_write
-from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.io.pairs import parse_pairs, write_pairs
 from scenes_hloc.io.supervision import read_supervision
 from scenes_hloc.viz import plot_bars
 
@@ -36,28 +36,23 @@ SETS = {
 
 def score(conf, weights, spec, cache):
     """{"auc@5", "auc@10", "auc@20", "precision"} or {"inliers", "inlier_ratio", "agreement"} of one model."""
-    if cache.exists() and json.loads(cache.read_text())["weights"] == weights:
-        return json.loads(cache.read_text())
-    for key in ("images", "pairs", "model", "supervision"):
-        if key in spec and not spec[key].exists():
-            raise SystemExit(f"{spec[key]} does not exist: make it with the README's commands (The shipped base model)")
-    pairs = parse_pairs(spec["pairs"])[:spec.get("max_pairs")]
-    if "supervision" in spec:
-        reference = read_supervision(spec["supervision"])
-        results = evaluate.agreement(spec["images"], {pair: reference[pair] for pair in pairs if pair in reference},
-                                     conf, weights=weights, threshold=spec["threshold"])
-        summary = {key: results[key] for key in ("inliers", "inlier_ratio", "agreement", "n_pairs")}
-    else:
-        cache.parent.mkdir(parents=True, exist_ok=True)
+    def measure():
+        for key in ("images", "pairs", "model", "supervision"):
+            if key in spec and not spec[key].exists():
+                raise SystemExit(f"{spec[key]} does not exist: make it with the README's commands (The shipped base "
+                                 "model)")
+        pairs = parse_pairs(spec["pairs"])[:spec.get("max_pairs")]
+        if "supervision" in spec:
+            reference = read_supervision(spec["supervision"])
+            results = evaluate.agreement(spec["images"], {pair: reference[pair] for pair in pairs if pair in reference},
+                                         conf, weights=weights, threshold=spec["threshold"])
+            return {key: results[key] for key in ("inliers", "inlier_ratio", "agreement", "n_pairs")}
         listed = cache.with_suffix(".pairs.txt")
-        listed.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        write_pairs(listed, pairs)
         results = evaluate.main(spec["images"], spec["model"], listed, conf=conf, weights=weights)
-        summary = {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
-    summary["weights"] = weights
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(cache) as tmp:
-        tmp.write_text(json.dumps(summary, indent=2))
-    return summary
+        return {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
+    return cached_summary(cache, weights, measure)
 
 
 def main():

@@ -21,7 +21,7 @@ import json
 import statistics
 from pathlib import Path
 
-from bench_matchers import add_matcher_arguments, build_error, matcher_setup, run
+from bench_matchers import add_matcher_arguments, build_error, cached_summary, matcher_setup, run
 from scenes_hloc.data import posed_sequence, stereo_rig
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
@@ -33,19 +33,11 @@ DEFAULT_CONFS = ["sift", "scenes", "scenes_photo", "scenes_base", "scenes_synth_
 
 def score(folder, name, weights, args):
     """evaluate's summary of conf ``name`` on the collection in ``folder`` (cached), with time per pair."""
-    cache = folder / "scores" / f"{name}.json"
-    if cache.exists():
-        cached = json.loads(cache.read_text())
-        if cached["weights"] == weights:  # scores of other --weights are measured again
-            return cached
-    results, seconds = run(name, folder / "images", folder / "sparse", folder / "pairs.txt", weights, args.device)
-    summary = {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
-    summary.update(matches=statistics.mean(row["n_matches"] for row in results["pairs"]),
-                   seconds_per_pair=seconds, weights=weights)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(cache) as tmp:
-        tmp.write_text(json.dumps(summary, indent=2))
-    return summary
+    def measure():
+        results, seconds = run(name, folder / "images", folder / "sparse", folder / "pairs.txt", weights, args.device)
+        return {**{key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")},
+                "matches": statistics.mean(row["n_matches"] for row in results["pairs"]), "seconds_per_pair": seconds}
+    return cached_summary(folder / "scores" / f"{name}.json", weights, measure)
 
 
 def main():

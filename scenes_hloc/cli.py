@@ -132,6 +132,16 @@ def _optional_int(value):
     return None if value.lower() == "none" else int(value)
 
 
+def collection_command(commands, name, module, default, run, summary, description, source_help):
+    """A prepare-* subcommand that builds one of ``module.confs``' collections from --source into --output."""
+    prep = commands.add_parser(name, help=summary, description=description)
+    prep.add_argument("--source", type=Path, required=True, help=source_help)
+    prep.add_argument("--output", type=Path, required=True)
+    prep.add_argument("--collection", choices=sorted(module.confs), default=default)
+    prep.set_defaults(run=run)
+    return prep
+
+
 def build_parser():
     from .models import confs
     parser = argparse.ArgumentParser(
@@ -342,40 +352,24 @@ def build_parser():
     prep.add_argument("--seed", type=int, default=0)
     prep.set_defaults(run=_prepare_san_francisco)
 
-    from .data import stereo_rig
-    prep = commands.add_parser(
-        "prepare-stereo-rig", help="a stereo rig's chessboard photographs -> posed collection of real photographs",
-        description="Calibrate the rig from its board photographs, undistort them and write a COLMAP model and "
-                    "the left/right pairs (README: real posed collections).")
-    prep.add_argument("--source", type=Path, required=True,
-                      help="folder of the photographs (opencv_stereo: OpenCV's samples/data)")
-    prep.add_argument("--output", type=Path, required=True)
-    prep.add_argument("--collection", choices=sorted(stereo_rig.confs), default="opencv_stereo")
-    prep.set_defaults(run=_prepare_stereo_rig)
-
-    from .data import posed_sequence
-    prep = commands.add_parser(
-        "prepare-posed-sequence", help="an image sequence with its camera poses -> posed collection",
-        description="Check the poses against the images (SIFT), write the images with a COLMAP model and pairs "
-                    "turned by a rotation floor (README: posed collections).")
-    prep.add_argument("--source", type=Path, required=True,
-                      help="folder of the sequence (visp_castle: ViSP-images/mbt-depth/Castle-simu)")
-    prep.add_argument("--output", type=Path, required=True)
-    prep.add_argument("--collection", choices=sorted(posed_sequence.confs), default="visp_castle")
-    prep.set_defaults(run=_prepare_posed_sequence)
-
-    from .data import image_sequence
-    prep = commands.add_parser(
-        "prepare-image-sequence", help="an unposed image sequence -> frame pairs with a teacher's F (real multi-view "
-                                       "pairs for pre-training)",
-        description="Write the frames with pairs a few frames apart, F per pair from a shipped matcher's matches, "
-                    "the last frames held out for validation (README: pre-training on real multi-view pairs).")
-    prep.add_argument("--source", type=Path, required=True,
-                      help="folder of the sequence (visp_cube: the ViSP-images folder of visp-images-data)")
-    prep.add_argument("--output", type=Path, required=True)
-    prep.add_argument("--collection", choices=sorted(image_sequence.confs), default="visp_cube")
+    from .data import image_sequence, posed_sequence, stereo_rig
+    collection_command(commands, "prepare-stereo-rig", stereo_rig, "opencv_stereo", _prepare_stereo_rig,
+                       "a stereo rig's chessboard photographs -> posed collection of real photographs",
+                       "Calibrate the rig from its board photographs, undistort them and write a COLMAP model and "
+                       "the left/right pairs (README: real posed collections).",
+                       "folder of the photographs (opencv_stereo: OpenCV's samples/data)")
+    collection_command(commands, "prepare-posed-sequence", posed_sequence, "visp_castle", _prepare_posed_sequence,
+                       "an image sequence with its camera poses -> posed collection",
+                       "Check the poses against the images (SIFT), write the images with a COLMAP model and pairs "
+                       "turned by a rotation floor (README: posed collections).",
+                       "folder of the sequence (visp_castle: ViSP-images/mbt-depth/Castle-simu)")
+    prep = collection_command(
+        commands, "prepare-image-sequence", image_sequence, "visp_cube", _prepare_image_sequence,
+        "an unposed image sequence -> frame pairs with a teacher's F (real multi-view pairs for pre-training)",
+        "Write the frames with pairs a few frames apart, F per pair from a shipped matcher's matches, the last "
+        "frames held out for validation (README: pre-training on real multi-view pairs).",
+        "folder of the sequence (visp_cube: the ViSP-images folder of visp-images-data)")
     prep.add_argument("--device", help="torch device of the teacher (default: cuda if available, else cpu)")
-    prep.set_defaults(run=_prepare_image_sequence)
 
     planes = commands.add_parser(
         "prepare-photo-planes",
