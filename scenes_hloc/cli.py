@@ -76,7 +76,7 @@ def _adapt(args):
         "holdout": args.holdout, "rounds": args.rounds, "bn_only": args.bn_only,
         "bootstrap": {"min_matches": args.min_matches, "min_inliers": args.min_inliers},
         "train": {"steps": args.steps, "lr": args.lr, "long_side": args.long_side, "batchnorm": args.batchnorm,
-                  "seed": args.seed},
+                  "seed": args.seed, "loss": args.loss},
     }
     conf = {section: ({k: v for k, v in values.items() if v is not None} if isinstance(values, dict) else values)
             for section, values in options.items() if values is not None}
@@ -308,6 +308,9 @@ def build_parser():
                        help=f"training input long side (default {defaults['train']['long_side']})")
     adapt.add_argument("--batchnorm", choices=["frozen", "train"],
                        help=f"BatchNorm statistics while training weights (default {defaults['train']['batchnorm']})")
+    adapt.add_argument("--loss", choices=["epipolar", "distill"],
+                       help="'epipolar': SCENES' losses on the teacher's F; 'distill': the correspondence losses on the "
+                            f"teacher's inlier matches (default {defaults['train']['loss']})")
     adapt.add_argument("--bn-only", action="store_true",
                        help="only re-estimate BatchNorm statistics on the images (no weight update)")
     adapt.add_argument("--eval-model", type=Path, help="COLMAP model with poses for the report's pose benchmark")

@@ -142,3 +142,32 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
     subprocess.run([sys.executable, str(launcher), json.dumps(SMALL), str(images), str(output)], check=True,
                    timeout=600)
     assert (output / "model.pt").stat().st_mtime_ns >= written
+
+
+def test_distill_trains_on_the_teachers_matches_and_refuses_what_has_none(indoor_320, tmp_path):
+    """train.loss 'distill': the fine-tuning (and its control) read the supervision h5 as the teacher's matches;
+    refused before any work where there are none (F from poses, a sparse base) or where rounds would re-estimate F."""
+    from scenes_hloc.models import get_conf
+    from scenes_hloc.training import bootstrap, trainer
+    output = tmp_path / "distilled"
+    output.mkdir()
+    write_pairs(output / "pairs-train.txt", parse_pairs(indoor_320 / "pairs-train.txt")[:4])
+    bootstrap.main({"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}, get_conf("sift"),
+                   indoor_320 / "images", output / "pairs-train.txt", output / "supervision-train.h5")
+    conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"train": {"loss": "distill"}}), None, None)
+    for update in ("weights", "batchnorm"):
+        config = trainer.load_config(adapt.finetune_config(conf, output, indoor_320 / "images", [160, 128], update))
+        (dataset,) = trainer.build_datasets(config)
+        assert dataset.supervision == "distill" and dataset[0]["matches_valid"].sum() >= 8
+    images = _images(indoor_320, tmp_path)
+    with pytest.raises(ConfigError, match=r"'distill'.*COLMAP model .*sparse.*poses"):
+        adapt.main({**SMALL, "train": {**SMALL["train"], "loss": "distill"}}, images, tmp_path / "a",
+                   model=indoor_320 / "sparse")
+    with pytest.raises(ConfigError, match=r"'distill'.*'aliked\+lightglue' is trained with its epipolar loss"):
+        adapt.main({**SMALL, "base": {"conf": "aliked+lightglue"}, "train": {**SMALL["train"], "loss": "distill"}},
+                   images, tmp_path / "b")
+    with pytest.raises(ConfigError, match=r"'rounds' > 1.*'distill'"):
+        adapt.main({**SMALL, "rounds": 2, "train": {**SMALL["train"], "loss": "distill"}}, images, tmp_path / "c")
+    with pytest.raises(ConfigError, match=r"'train\.loss' must be one of \['distill', 'epipolar'\], got 'l2'"):
+        adapt.main({**SMALL, "train": {**SMALL["train"], "loss": "l2"}}, images, tmp_path / "d")
+    assert not any((tmp_path / name).exists() for name in "abcd")

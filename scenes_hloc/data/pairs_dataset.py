@@ -13,14 +13,18 @@ Each item (a dict, batched by the default collate):
 - ``R_supervision`` [3, 3], ``t_supervision`` [3]: the relative pose behind F (noisy under ``pose_noise_deg``;
   for bootstrap supervision with a model, recovered from E = K1ᵀ F K0 and the inliers, t unit; else I, 0);
 - ``depth0``, ``depth1``: [H, W] camera z-depth at input resolution (zeros without ``depth`` supervision);
+- ``matches0``, ``matches1``: [MAX_MATCHES, 2] a teacher's matches in input pixels with ``matches_valid``
+  [MAX_MATCHES] bool (``distill``; none valid otherwise);
 - ``epipolar``: bool, supervised by F (``pose`` / ``bootstrap``); ``has_depth``: bool (``depth``);
+  ``has_matches``: bool (``distill``);
 - ``scale0``, ``scale1``: [2] original / input pixel size; ``names``: (name0, name1).
 
 Every item carries every key, so datasets of different supervision mix within one batch.
 
 Supervision modes: ``pose`` (F from the collection's COLMAP model), ``bootstrap`` (F from a
 supervision h5 of ``training.bootstrap``), ``depth`` (correspondences from depth + pose: the
-original losses). Input size: ``image_size`` [W, H] resizes every image to exactly that size;
+original losses), ``distill`` (the correspondences are the RANSAC inliers stored in such a supervision h5, a
+teacher's matches: the original losses on them, i.e. distillation of the teacher). Input size: ``image_size`` [W, H] resizes every image to exactly that size;
 ``resize_max`` N scales the long side to N and pads bottom/right to N x N (San Francisco).
 """
 import math
@@ -36,7 +40,8 @@ from ..io.pairs import parse_pairs
 from ..matching import read_image
 from .depth import depth_path, read_depth, relative_transform
 
-SUPERVISIONS = ("pose", "bootstrap", "depth")
+SUPERVISIONS = ("pose", "bootstrap", "depth", "distill")
+MAX_MATCHES = 1024  # a teacher's matches per item (fixed, so that items batch); more are subsampled
 
 
 def resize_transform(scale):
@@ -104,17 +109,21 @@ class PairDataset(torch.utils.data.Dataset):
                 raise KeyError(f"Pairs name images absent from the COLMAP model {model}: {missing[:5]}")
         if supervision == "depth" and self.depth_root is None:
             raise ValueError("Supervision 'depth' needs depth_root (the folder holding depth/).")
-        if supervision == "bootstrap":
+        if supervision in ("bootstrap", "distill"):
             self._read_bootstrap(bootstrap, model)
+        if supervision == "distill" and self.pairs_without_inliers:
+            raise ValueError(f"Supervision 'distill' learns the teacher's matches, the inliers stored with each pair, "
+                             f"and {bootstrap} stores none (or at most 7) for {len(self.pairs_without_inliers)} pairs, "
+                             f"e.g. {self.pairs_without_inliers[0]}; rerun the bootstrap into a new file.")
 
     def _read_bootstrap(self, bootstrap, model):
         """F of each accepted pair as (name0, name1) (pairs the bootstrap rejected carry no supervision), the
         uncertainty of each one stored with its inliers, and with a model the pose recovered from it."""
         from ..io.supervision import read_inliers, read_supervision
         if bootstrap is None:
-            raise ValueError("Supervision 'bootstrap' needs the supervision h5 of `scenes-hloc bootstrap`.")
+            raise ValueError(f"Supervision '{self.supervision}' needs the supervision h5 of `scenes-hloc bootstrap`.")
         fundamentals, inliers = read_supervision(bootstrap), read_inliers(bootstrap)
-        self.fundamentals, self.uncertainties, self.recovered_poses = {}, {}, {}
+        self.fundamentals, self.uncertainties, self.recovered_poses, self.matches = {}, {}, {}, {}
         for pair in self.pairs:
             if pair in fundamentals:
                 F, matches = fundamentals[pair], inliers.get(pair)
@@ -126,6 +135,7 @@ class PairDataset(torch.utils.data.Dataset):
                 continue
             self.fundamentals[pair] = F
             if matches is not None and len(matches[0]) > 7:
+                self.matches[pair] = matches
                 self.uncertainties[pair] = fundamental_uncertainty(F, *matches)
                 if model is not None:
                     self.recovered_poses[pair] = recover_pose(F, self.images[pair[0]]["K"], self.images[pair[1]]["K"],
@@ -164,6 +174,16 @@ class PairDataset(torch.utils.data.Dataset):
         canvas[:depth.shape[0], :depth.shape[1]] = depth
         return canvas
 
+    def _teacher_matches(self, index, scale0, scale1):
+        """The pair's stored matches [2, M, 2] in input pixels (hloc's pixel-centre rule), at most MAX_MATCHES:
+        a subset drawn per (seed, index) beyond that."""
+        matches = self.matches[self.pairs[index]]
+        if len(matches[0]) > MAX_MATCHES:
+            keep = np.sort(np.random.default_rng((self.seed, index)).choice(len(matches[0]), MAX_MATCHES, False))
+            matches = (matches[0][keep], matches[1][keep])
+        return np.stack([(np.asarray(points, np.float64) + 0.5) / scale - 0.5
+                         for points, scale in zip(matches, (scale0, scale1))]).astype(np.float32)
+
     def __getitem__(self, index):
         name0, name1 = self.pairs[index]
         image0, mask0, scale0, size0 = self._load(name0)
@@ -176,7 +196,9 @@ class PairDataset(torch.utils.data.Dataset):
         R_supervision, t_supervision = np.eye(3), np.zeros(3)  # the pose behind F (none when bootstrapped alone)
         F_directions = np.zeros((7, 3, 3))
         depth0, depth1 = np.zeros_like(image0[0]), np.zeros_like(image1[0])
-        if self.supervision == "bootstrap":
+        matches = np.zeros((2, MAX_MATCHES, 2), np.float32)
+        matches_valid = np.zeros(MAX_MATCHES, bool)
+        if self.supervision in ("bootstrap", "distill"):
             F = fundamental_to_input(self.fundamentals[(name0, name1)], scale0, scale1)
             if (name0, name1) in self.uncertainties:
                 F_directions = np.stack([fundamental_to_input(D, scale0, scale1)
@@ -185,6 +207,9 @@ class PairDataset(torch.utils.data.Dataset):
                 K0 = intrinsics_to_input(self.images[name0]["K"], scale0)
                 K1 = intrinsics_to_input(self.images[name1]["K"], scale1)
                 R_supervision, t_supervision = self.recovered_poses[(name0, name1)]
+            if self.supervision == "distill":
+                teacher = self._teacher_matches(index, scale0, scale1)
+                matches[:, :teacher.shape[1]], matches_valid[:teacher.shape[1]] = teacher, True
         else:
             info0, info1 = self.images[name0], self.images[name1]
             K0, K1 = intrinsics_to_input(info0["K"], scale0), intrinsics_to_input(info1["K"], scale1)
@@ -203,5 +228,8 @@ class PairDataset(torch.utils.data.Dataset):
                      "F_directions": torch.from_numpy(F_directions / np.linalg.norm(F)),
                      "bootstrapped": self.supervision == "bootstrap",
                      "R_supervision": torch.from_numpy(R_supervision), "t_supervision": torch.from_numpy(t_supervision),
-                     "epipolar": self.supervision in ("pose", "bootstrap"), "has_depth": self.supervision == "depth"})
+                     "matches0": torch.from_numpy(matches[0]), "matches1": torch.from_numpy(matches[1]),
+                     "matches_valid": torch.from_numpy(matches_valid),
+                     "epipolar": self.supervision in ("pose", "bootstrap"), "has_depth": self.supervision == "depth",
+                     "has_matches": self.supervision == "distill"})
         return item

@@ -7,7 +7,8 @@
 2. supervision: F per pair by RANSAC on a teacher's matches: the base itself (the paper's bootstrapping)
    or any registry matcher (a stronger teacher: beyond the paper); with a COLMAP model, F from its poses
    (weak supervision). Held-out pairs get F the same way: the reference of the guard.
-3. fine-tuning: the SCENES losses from the base; the student is scored on the held-out pairs against their
+3. fine-tuning: the SCENES losses from the base (``train.loss: distill``: the original correspondence losses on
+   the teacher's RANSAC inliers instead, a distillation of the teacher: beyond the paper); the student is scored on the held-out pairs against their
    F (inliers per pair) at the start and every ``eval_every`` steps, and the best checkpoint is kept, the
    base included: when no checkpoint beats the base, the output is the base and says so.
 4. the control: the same steps with BatchNorm statistics re-estimated and no weight update (``--bn-only``
@@ -53,6 +54,8 @@ REFERENCE_LONG_SIDE = 640  # the pixel thresholds below are for this long side
 MIN_IMAGES = 8
 MIN_TRAIN_PAIRS = 4  # supervised training pairs below which there is nothing to learn from
 MIN_HOLDOUT_PAIRS = 2  # supervised held-out pairs the guard needs
+SUPERVISIONS = {"epipolar": "bootstrap", "distill": "distill"}  # train.loss -> the trainer's supervision of the h5
+LOSS_NAMES = {"epipolar": "SCENES' epipolar losses", "distill": "the correspondence losses on the teacher's matches"}
 
 confs = {
     "default": {
@@ -64,7 +67,8 @@ confs = {
         "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 2.0},  # px at a long side of 640
         "rounds": 1,  # > 1: iterative bootstrapping, F re-estimated by the student at each round
         "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": 3e-5, "lambda": 0.5,
-                  "batchnorm": "frozen", "eval_every": 100, "seed": 0},
+                  "batchnorm": "frozen", "eval_every": 100, "seed": 0,
+                  "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         "guard": {"threshold": 2.0, "max_pairs": 8},  # px at a long side of 640; held-out pairs scored
         "bn_only": False,
     },
@@ -153,7 +157,8 @@ def finetune_config(conf, output, image_dir, image_size, update):
         "model": {"conf": conf["base"]["conf"], "weights": conf["base"]["weights"], "train_pad_num_gt_min": 100},
         "data": {"image_size": image_size,
                  "train": [{"collection": str(output), "images": str(Path(image_dir).resolve()),
-                            "pairs": "pairs-train.txt", "supervision": "bootstrap", "bootstrap": "supervision-train.h5"}]},
+                            "pairs": "pairs-train.txt", "supervision": SUPERVISIONS[train["loss"]],
+                            "bootstrap": "supervision-train.h5"}]},
         "loss": {"lambda": train["lambda"], "coarse_loss": "bce"},
         "optim": {"lr": train["lr"], "weight_decay": 0.01, "batch_size": train["batch_size"], "steps": train["steps"],
                   "warmup_steps": min(20, train["steps"] // 5), "grad_clip": 0.5, "precision": "bf16",
@@ -263,6 +268,11 @@ def resolve(conf, teacher_conf, model):
     if teacher_conf is None or teacher_conf.get("conf") is None:
         conf["teacher"].update(conf["base"])
     conf["supervision"] = "pose" if model is not None else "bootstrap"
+    if conf["train"]["loss"] == "distill" and (model is not None or sparse):
+        raise config_io.ConfigError(
+            "train.loss 'distill' learns the teacher's matches with the detector-free networks' correspondence losses; "
+            + (f"with a COLMAP model ({model}) F comes from its poses and there are no matches." if model is not None
+               else f"'{conf['base']['conf']}' is trained with its epipolar loss only."))
     return conf
 
 
@@ -277,6 +287,12 @@ def check(conf, source="adapt conf"):
     number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
     number(conf["teacher"]["long_side"], "teacher.long_side", source, integer=True, minimum=64)
     number(conf["train"]["eval_every"], "train.eval_every", source, integer=True, minimum=1)
+    if conf["train"]["loss"] not in SUPERVISIONS:
+        raise config_io.ConfigError(f"{source}: 'train.loss' must be one of {sorted(SUPERVISIONS)}, got "
+                                    f"{conf['train']['loss']!r}.")
+    if conf["train"]["loss"] == "distill" and conf["rounds"] > 1:
+        raise config_io.ConfigError(f"{source}: 'rounds' > 1 re-estimates F with the student, and train.loss "
+                                    "'distill' learns the fixed teacher's matches; use one of them.")
     if conf["pairs"]["retrieval"] not in extract_global.confs:
         raise config_io.ConfigError(f"{source}: 'pairs.retrieval' must be one of {sorted(extract_global.confs)}, "
                                     f"got {conf['pairs']['retrieval']!r}.")
@@ -440,7 +456,8 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
     markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
                 f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
                 f"{source}: F for {len(reference['train'])} of {len(parse_pairs(files['train']))} training pairs; "
-                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}, {frozen}.\n\n{verdict}\n\n"
+                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}, {frozen}, "
+                f"{LOSS_NAMES[conf['train']['loss']]}.\n\n{verdict}\n\n"
                 f"Held-out pairs ({len(holdout)}) scored against their F (inliers within "
                 f"{conf['guard']['threshold']:.2f} px); SfM of their {len(paired)} images{control}.\n\n"
                 f"{report_table(rows)}\n\n"

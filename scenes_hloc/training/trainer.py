@@ -2,7 +2,8 @@
 
 One loop serves every supervision mode. Each batch mixes pairs of the configured datasets by
 their weights; per sample, F-supervised pairs (``pose`` / ``bootstrap``) get the epipolar losses
-``(1 - λ)·coarse + λ·fine`` and ``depth`` pairs the original correspondence losses; ASpanFormer adds its
+``(1 - λ)·coarse + λ·fine``, ``depth`` pairs the original correspondence losses and ``distill`` pairs the same
+losses on a teacher's matches (the inliers of a bootstrap supervision h5); ASpanFormer adds its
 flow loss on the ground-truth coarse pairs of depth samples and on the pseudo ground truth (the selected
 on-line cells) of F-supervised ones. Batches are a
 pure function of (seed, step, rank), and every rank's generator states are checkpointed, so a resumed run
@@ -79,8 +80,8 @@ DATASET_DEFAULTS = {
     "collection": None,  # folder with images/, sparse/, depth/, pairs files (the common layout)
     "render": None,  # {"config": synth YAML, "overrides": {...}}: render the collection if it is missing
     "images": "images", "model": "sparse", "pairs": "pairs-train.txt",
-    "supervision": "pose",  # 'pose', 'bootstrap' or 'depth'
-    "bootstrap": None,  # supervision h5 (bootstrap), relative to the collection
+    "supervision": "pose",  # 'pose', 'bootstrap', 'depth' or 'distill'
+    "bootstrap": None,  # supervision h5 (bootstrap, distill), relative to the collection
     "weight": 1.0,  # share of the batch samples drawn from this dataset
     "pose_noise_deg": 0.0,  # perturb the supervising rotation and translation direction (ablation)
     "max_pairs": None,
@@ -169,10 +170,10 @@ def check_sparse(conf, source):
     if not is_sparse_trainable(conf["model"]["conf"]):
         return
     for index, spec in enumerate(conf["data"]["train"]):
-        if spec["supervision"] == "depth":
+        if spec["supervision"] in ("depth", "distill"):
             raise config_io.ConfigError(f"{source}: model.conf '{conf['model']['conf']}' is trained with the keypoint "
                                         f"epipolar loss (pose or bootstrap supervision); data.train[{index}] is "
-                                        "depth-supervised.")
+                                        f"{spec['supervision']}-supervised.")
     if conf["optim"]["update"] == "batchnorm":
         raise config_io.ConfigError(f"{source}: optim.update 'batchnorm' re-estimates BatchNorm statistics, and "
                                     f"model.conf '{conf['model']['conf']}' has none to train (its detector is frozen).")
@@ -242,7 +243,8 @@ def _path(collection, value):
 def build_datasets(conf, bootstrap_files=None):
     """One PairDataset per configured training dataset (bootstrap files may be overridden). A bootstrap dataset
     reads its collection's intrinsics only for ``loss.segment`` (the pose recovered from F), and needs the
-    inliers of every pair for it and for ``loss.band: propagated``."""
+    inliers of every pair for it and for ``loss.band: propagated``; a distill dataset reads the same file's F and
+    inliers (the teacher's matches) and no model."""
     size = {"image_size": conf["data"]["image_size"] if conf["data"]["resize_max"] is None else None,
             "resize_max": conf["data"]["resize_max"]}
     loss = conf["loss"]
@@ -253,12 +255,13 @@ def build_datasets(conf, bootstrap_files=None):
         supervision_file = (bootstrap_files or {}).get(index) or _path(root, spec["bootstrap"])
         bootstrapped = spec["supervision"] == "bootstrap"
         model = root / spec["model"]
+        reads_model = spec["supervision"] in ("pose", "depth") or (bootstrapped and loss["segment"])
         if bootstrapped and loss["segment"] and not model.is_dir():
             raise config_io.ConfigError(
                 f"data.train[{index}]: 'loss.segment' with bootstrap supervision recovers the pose behind F with the "
                 f"collection's intrinsics, and its COLMAP model {model} does not exist.")
         datasets.append(PairDataset(root / spec["images"], pairs, spec["supervision"],
-                                    model=model if not bootstrapped or loss["segment"] else None,
+                                    model=model if reads_model else None,
                                     bootstrap=supervision_file, depth_root=root,
                                     pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"],
                                     grayscale=not is_sparse_trainable(conf["model"]["conf"]), **size))
@@ -387,12 +390,13 @@ def training_loss(network, batch, loss_conf, autocast):
     if getattr(network, "assignment", None) is not None:
         return keypoint_training_loss(network, batch, loss_conf["keypoint"], autocast)
     data, hw_c = network_inputs(batch, network.coarse_stride)
-    has_depth = batch["has_depth"].bool()
-    if has_depth.any():
-        depth_data = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "has_depth")}
-        depth_data.update(hw0_c=hw_c, hw1_c=hw_c)
-        correspondence.coarse_ground_truth(depth_data, loss_conf["correspondence"]["depth_tolerance"])
-        data.update({k: v for k, v in depth_data.items() if k.startswith("spv_") or k == "conf_matrix_gt"})
+    has_correspondences = batch["has_depth"].bool() | batch["has_matches"].bool()
+    if has_correspondences.any():
+        truth = {k: batch[k] for k in ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1", "has_depth",
+                                       "matches0", "matches1", "matches_valid", "has_matches")}
+        truth.update(hw0_c=hw_c, hw1_c=hw_c)
+        correspondence.coarse_ground_truth(truth, loss_conf["correspondence"]["depth_tolerance"])
+        data.update({k: v for k, v in truth.items() if k.startswith("spv_") or k == "conf_matrix_gt"})
     with autocast:
         network(data)
 
@@ -416,10 +420,10 @@ def training_loss(network, batch, loss_conf, autocast):
                                            network.fine_reach)
         total = total + epipolar.combine(coarse, fine, loss_conf["lambda"])
         terms.update(coarse_epipolar=coarse.detach(), fine_epipolar=fine.detach())
-    if has_depth.any():
-        depth_loss, depth_terms = correspondence.total_loss(data, loss_conf["correspondence"])
-        total = total + depth_loss
-        terms.update(depth_terms)
+    if has_correspondences.any():
+        correspondence_loss, correspondence_terms = correspondence.total_loss(data, loss_conf["correspondence"])
+        total = total + correspondence_loss
+        terms.update(correspondence_terms)
         supervised_pairs.append((data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"]))
     pairs = [torch.cat(ids) for ids in zip(*supervised_pairs)] if supervised_pairs else [data["b_ids"][:0]] * 3
     for name, value in network.auxiliary_loss(data, pairs, loss_conf).items():
