@@ -24,8 +24,9 @@ Every item carries every key, so datasets of different supervision mix within on
 Supervision modes: ``pose`` (F from the collection's COLMAP model), ``bootstrap`` (F from a
 supervision h5 of ``training.bootstrap``), ``depth`` (correspondences from depth + pose: the
 original losses), ``distill`` (the correspondences are the RANSAC inliers stored in such a supervision h5, a
-teacher's matches: the original losses on them, i.e. distillation of the teacher). Input size: ``image_size`` [W, H] resizes every image to exactly that size;
-``resize_max`` N scales the long side to N and pads bottom/right to N x N (San Francisco).
+teacher's matches: the original losses on them, i.e. distillation of the teacher). Input size: ``image_size``
+[W, H] resizes every image to exactly that size; ``resize_max`` N scales the long side to N and pads
+bottom/right to N x N (San Francisco).
 """
 import math
 from pathlib import Path
