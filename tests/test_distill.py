@@ -83,6 +83,8 @@ def test_distill_items_carry_the_teachers_matches_in_input_pixels(indoor_320, tm
     write_supervision(bare, {pair: (F, 0, 0, True, None) for pair, (F, _) in stored.items()})
     with pytest.raises(ValueError, match=r"distill.*bare\.h5 stores none.*2 pairs"):
         PairDataset(indoor_320 / "images", pairs, "distill", bootstrap=bare, image_size=SIZE)
+    with pytest.raises(ValueError, match=r"Supervision 'distill' needs the supervision h5"):
+        PairDataset(indoor_320 / "images", pairs, "distill", image_size=SIZE)
 
 
 def test_distill_pairs_train_beside_depth_pairs(indoor_320, tmp_path):
