@@ -39,7 +39,7 @@ def _bootstrap(args):
 
 def _export(args):
     from .models.checkpoint import export_weights
-    print(f"Wrote {export_weights(args.source, args.destination, half=not args.float32)}")
+    print(f"Wrote {export_weights(args.sources, args.destination, half=not args.float32)}")
 
 
 def _aachen(args):
@@ -240,8 +240,9 @@ def build_parser():
 
     export = commands.add_parser(
         "export", help="weights of a training checkpoint without optimizer state (float16), as shipped",
-        description="Strip a scenes_hloc training checkpoint (last.pt / model.pt) down to its weights.")
-    export.add_argument("source", type=Path, help="scenes_hloc checkpoint")
+        description="Strip a scenes_hloc training checkpoint (last.pt / model.pt) down to its weights; given several "
+                    "runs of one architecture (e.g. seeds from one start), write their average (a weight soup).")
+    export.add_argument("sources", type=Path, nargs="+", help="scenes_hloc checkpoint(s)")
     export.add_argument("destination", type=Path, help="output weights file")
     export.add_argument("--float32", action="store_true", help="keep float32 storage (default: float16)")
     export.set_defaults(run=_export)

@@ -81,11 +81,23 @@ def load(config, defaults, open_keys=()):
     return merge(defaults, resolve_bases(config), str(config), open_keys)
 
 
+ABSENT = "<absent>"
+
+
+def _lookup(mapping, dotted):
+    """The value at a dotted key of nested dicts, or ABSENT."""
+    for key in dotted.split("."):
+        if not isinstance(mapping, dict) or key not in mapping:
+            return ABSENT
+        mapping = mapping[key]
+    return mapping
+
+
 def differences(previous, current, prefix=""):
     """{dotted key: (previous value, current value)} of every leaf where two configs differ."""
     changed = {}
     for key in sorted(set(previous) | set(current), key=str):
-        old, new = previous.get(key, "<absent>"), current.get(key, "<absent>")
+        old, new = previous.get(key, ABSENT), current.get(key, ABSENT)
         if isinstance(old, dict) and isinstance(new, dict):
             changed.update(differences(old, new, f"{prefix}{key}."))
         elif old != new:
@@ -93,10 +105,12 @@ def differences(previous, current, prefix=""):
     return changed
 
 
-def check_unchanged(previous, current, source, ignore=()):
+def check_unchanged(previous, current, source, ignore=(), defaults=None):
     """Refuse to mix a changed configuration into an existing output: a ConfigError naming ``source``
-    and each changed key (dotted keys listed in ``ignore`` may differ)."""
-    changed = {k: v for k, v in differences(previous, current).items() if k not in ignore}
+    and each changed key (dotted keys listed in ``ignore`` may differ). With ``defaults``, a key that
+    ``previous`` lacks and ``current`` holds at its default is an option added to the code since, not a change."""
+    changed = {k: v for k, v in differences(previous, current).items() if k not in ignore
+               and not (defaults is not None and v[0] == ABSENT and _lookup(defaults, k) == v[1])}
     if changed:
         listed = "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changed.items())
         raise ConfigError(f"{source} was made with another configuration ({listed}). Give a new output folder, "

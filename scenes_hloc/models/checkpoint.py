@@ -175,14 +175,25 @@ def write_checkpoint(path, payload):
     os.replace(temporary, path)
 
 
-def export_weights(source, destination, half=True):
-    """Weights of a package checkpoint (e.g. a training ``last.pt``) without optimizer state, as shipped.
+def export_weights(sources, destination, half=True):
+    """Weights of package checkpoints (e.g. training ``model.pt`` files) without optimizer state, as shipped.
 
-    With ``half`` floating-point tensors are stored as float16 (inference loads them into float32).
+    One source is exported as it is; several (runs of one architecture from one start, e.g. seeds) are averaged
+    tensor by tensor in float32 (a weight soup), the header taken from the first, its ``meta`` reduced to what all
+    sources share, with the sources named in ``meta.averaged``. With ``half`` floating-point tensors are stored as float16 (inference loads them into
+    float32).
     """
-    state, header = read_checkpoint(source)
-    if header.get("format") != FORMAT:
-        raise CheckpointError(f"{source} is not a scenes_hloc checkpoint; only those can be exported.")
+    sources = [sources] if isinstance(sources, (str, Path)) else list(sources)
+    read = [read_checkpoint(source) for source in sources]
+    for source, (_, header) in zip(sources, read):
+        if header.get("format") != FORMAT:
+            raise CheckpointError(f"{source} is not a scenes_hloc checkpoint; only those can be exported.")
+    state, header = read[0]
+    if len(sources) > 1:
+        state = _average([s for s, _ in read], [(h["arch"], h["variant"]) for _, h in read], sources)
+        metas = [h.get("meta", {}) for _, h in read]
+        shared = {k: v for k, v in metas[0].items() if all(m.get(k) == v for m in metas)}  # e.g. not the seeds
+        header = {**header, "meta": {**shared, "averaged": [str(source) for source in sources]}}
     if half:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     payload = {key: header[key] for key in ("format", "format_version", "arch", "variant", "config", "meta")
@@ -190,3 +201,26 @@ def export_weights(source, destination, half=True):
     payload["model"] = state
     write_checkpoint(destination, payload)
     return Path(destination)
+
+
+def _average(states, identities, sources):
+    """The mean of state dicts of one architecture; integer tensors (BatchNorm counters) must agree."""
+    for source, identity, state in zip(sources[1:], identities[1:], states[1:]):
+        if identity != identities[0]:
+            raise CheckpointError(f"{source} holds {' '.join(identity)} weights and {sources[0]} "
+                                  f"{' '.join(identities[0])}: only one architecture's runs can be averaged.")
+        mismatch = state_mismatch({k: v.shape for k, v in states[0].items()}, state)
+        if any(mismatch):
+            raise CheckpointError(f"{source} does not match {sources[0]}, so they cannot be averaged:\n"
+                                  + describe_mismatch(*mismatch))
+    averaged = {}
+    for key, first in states[0].items():
+        if first.is_floating_point():
+            averaged[key] = sum(state[key].float() for state in states) / len(states)
+            continue
+        differing = [source for source, state in zip(sources, states) if not torch.equal(state[key], first)]
+        if differing:
+            raise CheckpointError(f"{key} is {first.tolist()} in {sources[0]} but differs in {differing[0]}: "
+                                  "integer tensors cannot be averaged.")
+        averaged[key] = first
+    return averaged

@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from .. import config as config_io
 from .. import logger
+from ..data import photometric
 from ..data.pairs_dataset import SUPERVISIONS, PairDataset
 from ..io import atomic_write, exclusive
 from ..io.pairs import parse_pairs, write_pairs
@@ -58,6 +59,7 @@ defaults = {
         "num_workers": 0,
         "train": [],  # datasets, see DATASET_DEFAULTS
         "eval": None,  # {"collection", "images", "model", "pairs", "max_pairs", "epi_threshold"}
+        "augment": dict(photometric.defaults),  # photometric augmentation of the training inputs (off at 0)
     },
     "loss": {**epipolar.defaults, "flow_weight": aspan_flow.FLOW_WEIGHT,  # ASpanFormer's flow loss
              "correspondence": dict(correspondence.defaults),
@@ -153,6 +155,9 @@ def check_values(conf, source):
     if data["resize_max"] is not None:
         number(data["resize_max"], "data.resize_max", integer=True, minimum=8)
     number(data["num_workers"], "data.num_workers", integer=True, minimum=0)
+    number(data["augment"]["probability"], "data.augment.probability", minimum=0, maximum=1)
+    for key in ("gamma", "contrast", "brightness", "blur_sigma", "noise"):
+        number(data["augment"][key], f"data.augment.{key}", minimum=0)
     for index, spec in enumerate(data["train"]):
         if spec["supervision"] not in SUPERVISIONS:
             raise config_io.ConfigError(f"{source}: 'data.train[{index}].supervision' must be one of {SUPERVISIONS}, "
@@ -516,7 +521,8 @@ def check_resumable(output, conf):
     previous = json.loads(previous_path.read_text())
     current = json.loads(json.dumps(conf, default=str))
     ignore = () if conf["optim"]["decay"] == "cosine" else ("optim.steps",)
-    config_io.check_unchanged(previous, current, f"{previous_path} (the run being resumed)", ignore)
+    config_io.check_unchanged(previous, current, f"{previous_path} (the run being resumed)", ignore,
+                              defaults=json.loads(json.dumps(defaults, default=str)))
 
 
 def evaluate_checkpoint(conf, checkpoint, step, output):
@@ -663,6 +669,11 @@ def _train(conf, output, resume, rank, world_size, device):
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             for key in FLOAT64_KEYS:
                 batch[key] = batch[key].float()
+            if conf["data"]["augment"]["probability"] > 0:
+                generator = photometric.batch_generator(conf["seed"], step, rank)
+                for side in ("image0", "image1"):
+                    batch[side] = photometric.photometric(batch[side], batch["mask" + side[-1]],
+                                                          conf["data"]["augment"], generator)
             if statistics_only:
                 record = batchnorm_step(network, batch, autocast, world_size)
             else:
