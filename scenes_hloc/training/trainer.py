@@ -7,7 +7,8 @@ losses on a teacher's matches (the inliers of a bootstrap supervision h5); ASpan
 flow loss on the ground-truth coarse pairs of depth samples and on the pseudo ground truth (the selected
 on-line cells) of F-supervised ones. Batches are a
 pure function of (seed, step, rank), and every rank's generator states are checkpointed, so a resumed run
-sees exactly the batches and draws it would have seen; resuming refuses a changed configuration.
+sees exactly the batches and draws it would have seen (``data.augment``'s photometric draws included);
+resuming refuses a changed configuration, but not an option added to the code since at its default.
 ``optim.update: batchnorm`` is the control that separates the losses from their side effects: the same
 batches go through the network in train mode without gradients, so only the BatchNorm statistics adapt;
 ``optim.batchnorm: frozen`` is its converse, weights trained with the base's BatchNorm statistics kept.
