@@ -28,8 +28,8 @@ def photometric(images, masks, conf, generator):
     the draws are the same on any device)."""
     batch = images.shape[0]
 
-    def draw(*shape):
-        return torch.rand(batch, *shape, generator=generator).to(images.device)
+    def draw():
+        return torch.rand(batch, generator=generator).to(images.device)
 
     def chosen():
         return draw() < conf["probability"]

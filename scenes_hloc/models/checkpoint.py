@@ -179,9 +179,9 @@ def export_weights(sources, destination, half=True):
     """Weights of package checkpoints (e.g. training ``model.pt`` files) without optimizer state, as shipped.
 
     One source is exported as it is; several (runs of one architecture from one start, e.g. seeds) are averaged
-    tensor by tensor in float32 (a weight soup), the header taken from the first, its ``meta`` reduced to what all
-    sources share, with the sources named in ``meta.averaged``. With ``half`` floating-point tensors are stored as float16 (inference loads them into
-    float32).
+    tensor by tensor in float32 (a weight soup), the header taken from the first, its ``meta`` reduced to what
+    all sources share, with the sources named in ``meta.averaged``. With ``half`` floating-point tensors are
+    stored as float16 (inference loads them into float32).
     """
     sources = [sources] if isinstance(sources, (str, Path)) else list(sources)
     read = [read_checkpoint(source) for source in sources]

@@ -156,9 +156,8 @@ def check_values(conf, source):
     if data["resize_max"] is not None:
         number(data["resize_max"], "data.resize_max", integer=True, minimum=8)
     number(data["num_workers"], "data.num_workers", integer=True, minimum=0)
-    number(data["augment"]["probability"], "data.augment.probability", minimum=0, maximum=1)
-    for key in ("gamma", "contrast", "brightness", "blur_sigma", "noise"):
-        number(data["augment"][key], f"data.augment.{key}", minimum=0)
+    for key in photometric.defaults:
+        number(data["augment"][key], f"data.augment.{key}", minimum=0, maximum=1 if key == "probability" else None)
     for index, spec in enumerate(data["train"]):
         if spec["supervision"] not in SUPERVISIONS:
             raise config_io.ConfigError(f"{source}: 'data.train[{index}].supervision' must be one of {SUPERVISIONS}, "
