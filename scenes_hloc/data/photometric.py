@@ -28,23 +28,22 @@ def photometric(images, masks, conf, generator):
     the draws are the same on any device)."""
     batch = images.shape[0]
 
-    def draw():
-        return torch.rand(batch, generator=generator).to(images.device)
+    def draw():  # one number per image, [B, 1, 1, 1] to broadcast over its pixels
+        return torch.rand(batch, generator=generator).to(images.device)[:, None, None, None]
 
     def chosen():
         return draw() < conf["probability"]
 
     valid = masks[:, None].to(images.dtype)
-    out = images
-    log_gamma = (2 * draw() - 1) * math.log1p(conf["gamma"])
-    out = torch.where(chosen()[:, None, None, None], out.clamp_min(1e-6) ** log_gamma.exp()[:, None, None, None], out)
+    exponent = ((2 * draw() - 1) * math.log1p(conf["gamma"])).exp()
+    out = torch.where(chosen(), images.clamp_min(1e-6) ** exponent, images)
     mean = (out * valid).sum((1, 2, 3), keepdim=True) / (valid.sum((1, 2, 3), keepdim=True) * out.shape[1]).clamp_min(1)
     factor = 1 + (2 * draw() - 1) * conf["contrast"]
-    out = torch.where(chosen()[:, None, None, None], mean + (out - mean) * factor[:, None, None, None], out)
+    out = torch.where(chosen(), mean + (out - mean) * factor, out)
     offset = (2 * draw() - 1) * conf["brightness"]
-    out = torch.where(chosen()[:, None, None, None], out + offset[:, None, None, None], out)
-    sigma = 0.3 + draw() * max(conf["blur_sigma"] - 0.3, 0.0)
-    blurred = chosen()
+    out = torch.where(chosen(), out + offset, out)
+    sigma = 0.3 + draw().flatten() * max(conf["blur_sigma"] - 0.3, 0.0)
+    blurred = chosen().flatten()
     if conf["blur_sigma"] > 0 and bool(blurred.any()):
         radius = math.ceil(3 * conf["blur_sigma"])
         soft = kornia.filters.gaussian_blur2d(out[blurred], 2 * radius + 1, sigma[blurred, None].expand(-1, 2))
@@ -52,9 +51,8 @@ def photometric(images, masks, conf, generator):
         out[blurred] = soft
     noise_std = draw() * conf["noise"]
     noise = torch.randn(images.shape, generator=generator).to(images.device)
-    out = torch.where(chosen()[:, None, None, None], out + noise * noise_std[:, None, None, None], out)
+    out = torch.where(chosen(), out + noise * noise_std, out)
     return out.clamp(0, 1) * valid
-
 
 def batch_generator(seed, step, rank):
     """The generator of one training step's draws: a pure function of (seed, step, rank), as the batches are, so

@@ -190,7 +190,7 @@ def export_weights(sources, destination, half=True):
             raise CheckpointError(f"{source} is not a scenes_hloc checkpoint; only those can be exported.")
     state, header = read[0]
     if len(sources) > 1:
-        state = _average([s for s, _ in read], [(h["arch"], h["variant"]) for _, h in read], sources)
+        state = _average(read, sources)
         metas = [h.get("meta", {}) for _, h in read]
         shared = {k: v for k, v in metas[0].items() if all(m.get(k) == v for m in metas)}  # e.g. not the seeds
         header = {**header, "meta": {**shared, "averaged": [str(source) for source in sources]}}
@@ -203,8 +203,11 @@ def export_weights(sources, destination, half=True):
     return Path(destination)
 
 
-def _average(states, identities, sources):
-    """The mean of state dicts of one architecture; integer tensors (BatchNorm counters) must agree."""
+def _average(read, sources):
+    """The mean of the state dicts of (state, header) pairs of one architecture; integer tensors (BatchNorm
+    counters) must agree."""
+    states = [state for state, _ in read]
+    identities = [(header["arch"], header["variant"]) for _, header in read]
     for source, identity, state in zip(sources[1:], identities[1:], states[1:]):
         if identity != identities[0]:
             raise CheckpointError(f"{source} holds {' '.join(identity)} weights and {sources[0]} "

@@ -671,9 +671,9 @@ def _train(conf, output, resume, rank, world_size, device):
                 batch[key] = batch[key].float()
             if conf["data"]["augment"]["probability"] > 0:
                 generator = photometric.batch_generator(conf["seed"], step, rank)
-                for side in ("image0", "image1"):
-                    batch[side] = photometric.photometric(batch[side], batch["mask" + side[-1]],
-                                                          conf["data"]["augment"], generator)
+                for side in (0, 1):
+                    batch[f"image{side}"] = photometric.photometric(batch[f"image{side}"], batch[f"mask{side}"],
+                                                                    conf["data"]["augment"], generator)
             if statistics_only:
                 record = batchnorm_step(network, batch, autocast, world_size)
             else:
