@@ -144,6 +144,17 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
     assert (output / "model.pt").stat().st_mtime_ns >= written
 
 
+def test_rounds_re_estimate_f_with_the_student_at_the_teachers_size(tmp_path):
+    """--rounds R: the student re-estimates F R - 1 times, matching at the teacher's long side as the first round
+    did (its conf's run size would be 960, and another F for every round after the first)."""
+    conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"rounds": 3, "teacher": {"long_side": 480},
+                                                                        "train": {"steps": 600}}), None, None)
+    schedule = adapt.finetune_config(conf, tmp_path, tmp_path, [320, 256], "weights")["schedule"]
+    assert schedule["bootstrap_every"] == 200 and schedule["bootstrap_long_side"] == 480
+    single = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {}), None, None)
+    assert "bootstrap_long_side" not in adapt.finetune_config(single, tmp_path, tmp_path, [320, 256], "weights")["schedule"]
+
+
 def test_distill_trains_on_the_teachers_matches_and_refuses_what_has_none(indoor_320, tmp_path):
     """train.loss 'distill': the fine-tuning (and its control) read the supervision h5 as the teacher's matches;
     refused before any work where there are none (F from poses, a sparse base) or where rounds would re-estimate F."""

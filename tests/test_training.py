@@ -9,8 +9,8 @@ import torch
 
 from scenes_hloc.config import ConfigError
 from scenes_hloc.data.pairs_dataset import PairDataset
-from scenes_hloc.io.pairs import parse_pairs
-from scenes_hloc.io.supervision import read_supervision
+from scenes_hloc.io.pairs import parse_pairs, write_pairs
+from scenes_hloc.io.supervision import read_inliers, read_supervision
 from scenes_hloc.models import PACKAGED_WEIGHTS, get_conf, load_model
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.training import trainer
@@ -329,6 +329,30 @@ def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_mode
     conf["optim"]["steps"] = 6
     trainer.main(conf, resume=True)
     assert refreshed.stat().st_mtime_ns == written and (output / "bootstrap-0-step000004.h5").exists()
+
+
+@pytest.mark.skipif(not (PACKAGED_WEIGHTS / "scenes_base.pt").exists(), reason="needs the shipped base model")
+def test_iterative_bootstrapping_matches_at_the_schedules_long_side(indoor_320, tmp_path, fast_base):
+    """schedule.bootstrap_long_side: the refreshed F come from the current model's matches at that size (adapt's
+    teachers' size), not at its conf's run size (here 320, the renders' own)."""
+    pairs = tmp_path / "pairs.txt"
+    write_pairs(pairs, parse_pairs(indoor_320 / "pairs-train.txt")[:2])
+    inliers = {}
+    for long_side in (None, 160):
+        conf = trainer.load_config(_config(indoor_320, tmp_path / str(long_side),
+                                           model={"conf": "scenes_base"},
+                                           schedule={"bootstrap_every": 2, "bootstrap_long_side": long_side},
+                                           data={"train": [{"collection": str(indoor_320), "supervision": "bootstrap",
+                                                            "pairs": str(pairs), "bootstrap": "unused.h5"}]}))
+        conf["bootstrap"].update(min_matches=10, min_inliers=8, ransac_threshold=1.0)
+        (refreshed,) = trainer.refresh_bootstrap(conf, PACKAGED_WEIGHTS / "scenes_base.pt", 2,
+                                                 tmp_path / str(long_side)).values()
+        inliers[long_side] = {pair: len(points) for pair, (points, _) in read_inliers(refreshed).items()}
+    assert inliers[None].keys() == inliers[160].keys() and len(inliers[None]) == 2
+    # a quarter of the pixels: a coarse grid of a quarter of the cells, so far fewer matches
+    assert all(inliers[160][pair] < 0.6 * inliers[None][pair] for pair in inliers[None])
+    with pytest.raises(ConfigError, match=r"schedule\.bootstrap_long_side"):
+        trainer.load_config(_config(indoor_320, tmp_path / "bad", schedule={"bootstrap_long_side": 8}))
 
 
 def test_aspanformer_fine_tunes_with_its_flow_loss(indoor_320, tmp_path):

@@ -175,7 +175,8 @@ def finetune_config(conf, output, image_dir, image_size, update):
                                   "min_inliers": conf["bootstrap"]["min_inliers"]}
         config["schedule"].update(eval_every=train["eval_every"], keep_best="inliers")
         if conf["rounds"] > 1 and conf["supervision"] == "bootstrap":
-            config["schedule"]["bootstrap_every"] = math.ceil(train["steps"] / conf["rounds"])
+            config["schedule"].update(bootstrap_every=math.ceil(train["steps"] / conf["rounds"]),
+                                      bootstrap_long_side=conf["teacher"]["long_side"])
     return config
 
 

@@ -75,7 +75,10 @@ defaults = {
         "batchnorm": "train",  # BatchNorm statistics while training weights: 'train' (re-estimated) or 'frozen'
     },
     # keep_best: None, or the evaluation key (e.g. 'auc@10', 'inliers') whose best checkpoint becomes best.pt
-    "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0, "keep_best": None},
+    # bootstrap_long_side: the long side the current model matches at when bootstrap_every re-estimates F (None:
+    # its conf's run size; adapt sets its teachers' size, so that every round's F comes from matches at one size)
+    "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0,
+                 "bootstrap_long_side": None, "keep_best": None},
     "bootstrap": dict(bootstrap.confs["paper"]),
 }
 
@@ -142,6 +145,8 @@ def check_values(conf, source):
         number(schedule[key], f"schedule.{key}", integer=True, minimum=1)
     for key in ("eval_every", "bootstrap_every"):
         number(schedule[key], f"schedule.{key}", integer=True, minimum=0)
+    if schedule["bootstrap_long_side"] is not None:
+        number(schedule["bootstrap_long_side"], "schedule.bootstrap_long_side", integer=True, minimum=64)
     number(loss["lambda"], "loss.lambda", minimum=0, maximum=1)
     number(loss["theta"], "loss.theta", above=0)
     number(loss["fine_scale"], "loss.fine_scale", above=0)
@@ -759,12 +764,16 @@ def _checkpoint(conf, network, identity, optimizer, scheduler, step, output, wor
 
 def refresh_bootstrap(conf, checkpoint, step, output):
     """Iterative bootstrapping: re-estimate F of every bootstrap dataset with the current model."""
+    student = conf["model"]["conf"]
+    if conf["schedule"]["bootstrap_long_side"] is not None:
+        student = bootstrap.teacher_matcher({"conf": student, "weights": str(checkpoint),
+                                             "long_side": conf["schedule"]["bootstrap_long_side"]})
     files = {}
     for index, spec in enumerate(conf["data"]["train"]):
         if spec["supervision"] != "bootstrap":
             continue
         root = Path(spec["collection"])
-        files[index] = bootstrap.main(conf["bootstrap"], conf["model"]["conf"], root / spec["images"],
+        files[index] = bootstrap.main(conf["bootstrap"], student, root / spec["images"],
                                       root / spec["pairs"], output / f"bootstrap-{index}-step{step:06d}.h5",
                                       weights=checkpoint)
     return files
