@@ -146,7 +146,7 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
 
 def test_rounds_re_estimate_f_with_the_student_at_the_teachers_size(tmp_path):
     """--rounds R: the student re-estimates F R - 1 times, matching at the teacher's long side as the first round
-    did (its conf's run size would be 960, and another F for every round after the first)."""
+    did, not at its conf's run size (960), which would make every later round's F another protocol's."""
     conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"rounds": 3, "teacher": {"long_side": 480},
                                                                         "train": {"steps": 600}}), None, None)
     schedule = adapt.finetune_config(conf, tmp_path, tmp_path, [320, 256], "weights")["schedule"]
