@@ -54,6 +54,7 @@ def photometric(images, masks, conf, generator):
     out = torch.where(chosen(), out + noise * noise_std, out)
     return out.clamp(0, 1) * valid
 
+
 def batch_generator(seed, step, rank):
     """The generator of one training step's draws: a pure function of (seed, step, rank), as the batches are, so
     a resumed run augments exactly as an uninterrupted one."""
