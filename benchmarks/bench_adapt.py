@@ -2,7 +2,7 @@
 
     python benchmarks/bench_adapt.py [--split test|val] [--num-images 40] [--seed 11] [--eval-pairs 30] [--scale 2]
                                      [--output outputs/bench_adapt] [--base CONF] [--teacher CONF] [--steps N]
-                                     [--lr LR] [--batchnorm frozen|train]
+                                     [--lr LR] [--batchnorm frozen|train] [--long-side PX] [--rounds R]
 
 The demo's hall (``synth_drone``, rendered for --seed at --scale times the demo's 320x240, by default 640x480 as
 photographs are nearer the matcher's 960 px run size than the demo's renders; or reused from an earlier render
@@ -33,6 +33,8 @@ def main():
     parser.add_argument("--steps", type=int)
     parser.add_argument("--lr", type=float)
     parser.add_argument("--batchnorm", choices=["frozen", "train"])
+    parser.add_argument("--long-side", type=int, help="training long side (px)")
+    parser.add_argument("--rounds", type=int, help="bootstrapping rounds (F re-estimated by the student)")
     args = parser.parse_args()
 
     width, height = demo.conf["image_size"]
@@ -53,13 +55,16 @@ def main():
     chosen = set(names)
     eval_pairs = write_pairs(args.output / f"eval-pairs_{args.split}_seed-{args.seed}_x{args.scale}.txt",
                              [p for p in pairs if p[0] in chosen and p[1] in chosen][:args.eval_pairs])
-    overrides = {"train": {k: getattr(args, k) for k in ("steps", "lr", "batchnorm") if getattr(args, k) is not None}}
+    overrides = {"train": {k: getattr(args, k) for k in ("steps", "lr", "batchnorm", "long_side")
+                           if getattr(args, k) is not None}}
+    if args.rounds is not None:
+        overrides["rounds"] = args.rounds
     if args.base:
         overrides["base"] = {"conf": args.base}
     if args.teacher:
         overrides["teacher"] = {"conf": args.teacher}
     label = "_".join(f"{k}-{v}" for k, v in sorted({**overrides["train"], "base": args.base,
-                                                     "teacher": args.teacher}.items())
+                                                     "teacher": args.teacher, "rounds": args.rounds}.items())
                      if v is not None) or "defaults"
     start = time.perf_counter()
     result = adapt.main(overrides, folder, args.output / f"adapt_{args.split}_seed-{args.seed}_x{args.scale}_{label}",

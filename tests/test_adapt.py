@@ -20,8 +20,9 @@ from scenes_hloc.pipelines import adapt
 pytestmark = pytest.mark.skipif(not Path(models.confs["scenes"]["model"]["weights"]).exists(),
                                 reason="needs the shipped default model")
 
-# 24 renders of 320x240: the teacher at their size, small pair thresholds, two steps, 3 held-out pairs scored
-SMALL = {"pairs": {"num_matched": 3, "sequential": 2}, "holdout": 0.25, "teacher": {"long_side": 320},
+# 24 renders of 320x240: the teacher at half their size (a quarter of the matching time, the largest share of a
+# run), small pair thresholds, two steps, 3 held-out pairs scored
+SMALL = {"pairs": {"num_matched": 3, "sequential": 2}, "holdout": 0.25, "teacher": {"long_side": 160},
          "bootstrap": {"min_matches": 10, "min_inliers": 8},
          "train": {"steps": 2, "eval_every": 1, "long_side": 160}, "guard": {"max_pairs": 3}}
 
@@ -37,7 +38,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     images, output = _images(indoor_320, tmp_path), tmp_path / "adapted"
     posed = {"eval_model": indoor_320 / "sparse",
              "eval_pairs": write_pairs(tmp_path / "test-pairs.txt", parse_pairs(indoor_320 / "pairs-test.txt")[:3])}
-    result = adapt.main(SMALL, images, output, **posed)
+    iterative = {**SMALL, "rounds": 2}
+    result = adapt.main(iterative, images, output, **posed)
     saved = json.loads((output / "adapted.json").read_text())
     assert saved["conf"] == "scenes" and saved["selected"] in ("adapted", "base")
     assert saved["supervision"] == "bootstrap" and saved["teacher"]["conf"] == "scenes"
@@ -50,8 +52,11 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     records = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records if r["kind"] == "eval"] == [0, 1, 2]
     assert (saved["selected"] == "base") == (saved["best_step"] == 0)
+    # the second round's F came from the student at step 1, and the report says so
+    assert read_supervision(output / "runs" / "adapted" / "bootstrap-0-step000001.h5")
     report = (output / "report.md").read_text()
     assert "| bn_only |" in report and "| adapted |" in report and "AUC@10" in report
+    assert "2 steps at 160x128 in 2 rounds (F re-estimated by the student at step 1)" in report
     assert (output / "matches_base.png").stat().st_size > 1000 and (output / "matches_adapted.png").exists()
     # the control moved BatchNorm statistics only
     bn, _ = read_checkpoint(output / "runs" / "bn_only" / "model.pt")
@@ -61,10 +66,10 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
 
     # rerunning the command resumes (here: finds everything done); another setting is refused, naming it
     written = (output / "model.pt").stat().st_mtime_ns
-    adapt.main(SMALL, images, output, **posed)
+    adapt.main(iterative, images, output, **posed)
     assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written
     with pytest.raises(ConfigError, match=r"adapt-config\.json.*train\.lr: 3e-05 -> 0\.001"):
-        adapt.main({**SMALL, "train": {**SMALL["train"], "lr": 1e-3}}, images, output)
+        adapt.main({**iterative, "train": {**SMALL["train"], "lr": 1e-3}}, images, output)
 
 
 def test_a_student_that_never_beats_the_base_leaves_the_base(indoor_320, tmp_path, fast_base):
@@ -108,7 +113,7 @@ def test_bn_only_from_the_command_line(indoor_320, tmp_path, fast_base, capsys):
     images, output = _images(indoor_320, tmp_path), tmp_path / "bn"
     code = cli_main(["adapt", "--images", str(images), "--output", str(output), "--bn-only", "--num-matched", "3",
                      "--sequential", "2", "--holdout", "0.25", "--min-matches", "10", "--min-inliers", "8",
-                     "--teacher-long-side", "320", "--steps", "2", "--long-side", "160"])
+                     "--teacher-long-side", "160", "--steps", "2", "--long-side", "160"])
     assert code == 0, capsys.readouterr().err
     saved = json.loads((output / "adapted.json").read_text())
     assert set(saved["rows"]) == {"base", "bn_only"} and saved["selected"] in ("bn_only", "base")

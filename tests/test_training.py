@@ -311,17 +311,19 @@ def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_mode
     from scenes_hloc.training import bootstrap
     base = str(PACKAGED_WEIGHTS / "scenes_base.pt")
     rules = {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}
-    first = bootstrap.main(rules, get_conf("scenes_base", weights=base), indoor_320 / "images",
-                           indoor_320 / "pairs-train.txt", tmp_path / "first.h5")
+    pairs = write_pairs(tmp_path / "pairs.txt", parse_pairs(indoor_320 / "pairs-train.txt")[:6])  # matched 3 times
+    first = bootstrap.main(rules, get_conf("scenes_base", weights=base), indoor_320 / "images", pairs,
+                           tmp_path / "first.h5")
     output = tmp_path / "iterative"
     conf = _config(indoor_320, output, steps=4, model={"conf": "scenes_base", "weights": base},
                    schedule={"bootstrap_every": 2}, data={"train": [
-                       {"collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(first)}]})
+                       {"collection": str(indoor_320), "supervision": "bootstrap", "pairs": str(pairs),
+                        "bootstrap": str(first)}]})
     conf["bootstrap"] = rules
     trainer.main(conf)
     refreshed = output / "bootstrap-0-step000002.h5"
     assert refreshed.exists()
-    assert len(read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(indoor_320 / "pairs-train.txt"))
+    assert len(read_supervision(refreshed, accepted_only=False)) == 6
     # one checkpoint per step, the boundary's included (it used to be written again after the refresh)
     assert [r["step"] for r in _log(output) if r["kind"] == "checkpoint"] == [2, 4]
     # the round's file follows from the step: a run resumed after the boundary trains on it, unchanged

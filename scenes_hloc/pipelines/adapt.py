@@ -174,10 +174,17 @@ def finetune_config(conf, output, image_dir, image_size, update):
                                   "threshold": conf["guard"]["threshold"],
                                   "min_inliers": conf["bootstrap"]["min_inliers"]}
         config["schedule"].update(eval_every=train["eval_every"], keep_best="inliers")
-        if conf["rounds"] > 1 and conf["supervision"] == "bootstrap":
-            config["schedule"].update(bootstrap_every=math.ceil(train["steps"] / conf["rounds"]),
+        if round_length(conf):
+            config["schedule"].update(bootstrap_every=round_length(conf),
                                       bootstrap_long_side=conf["teacher"]["long_side"])
     return config
+
+
+def round_length(conf):
+    """Steps between the student's re-estimations of F (iterative bootstrapping); 0 for a single round."""
+    if conf["rounds"] > 1 and conf["supervision"] == "bootstrap":
+        return math.ceil(conf["train"]["steps"] / conf["rounds"])
+    return 0
 
 
 def training_size(long_side, image_dir, names):
@@ -455,10 +462,14 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
                f"No {candidate} checkpoint beat the base on the held-out pairs: **the output is the base**, unchanged.")
     frozen = f"BatchNorm {conf['train']['batchnorm']}" if "bn_only" in rows else "the detector frozen"
     control = "; bn_only = the same steps with BatchNorm statistics only (no weight update)" if "bn_only" in rows else ""
+    rounds = ""
+    if round_length(conf):
+        refreshed = ", ".join(map(str, range(round_length(conf), conf["train"]["steps"], round_length(conf))))
+        rounds = f" in {conf['rounds']} rounds (F re-estimated by the student at step {refreshed})"
     markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
                 f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
                 f"{source}: F for {len(reference['train'])} of {len(parse_pairs(files['train']))} training pairs; "
-                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}, {frozen}, "
+                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}{rounds}, {frozen}, "
                 f"{LOSS_NAMES[conf['train']['loss']]}.\n\n{verdict}\n\n"
                 f"Held-out pairs ({len(holdout)}) scored against their F (inliers within "
                 f"{conf['guard']['threshold']:.2f} px); SfM of their {len(paired)} images{control}.\n\n"
