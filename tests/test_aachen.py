@@ -83,7 +83,7 @@ def test_bootstrap_finetuning_on_the_db_images_runs_end_to_end(tmp_path, indoor_
                  "bootstrap": {"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}}
     conf, weights = aachen.finetune(tmp_path / "aachen", images, tmp_path / "outputs", descriptors,
                                     base_conf="scenes_base", base_weights=PACKAGED_WEIGHTS / "scenes_base.pt",
-                                    overrides=overrides)
+                                    num_matched=3, overrides=overrides)  # 3 retrieval neighbours, not every db pair
     pairs = (tmp_path / "outputs" / "pairs-db-finetune.txt").read_text().split("\n")
     assert pairs and all(line.startswith("db/") for line in pairs if line)
     assert weights.exists() and conf == "scenes_base"
