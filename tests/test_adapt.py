@@ -151,13 +151,16 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
 
 def test_rounds_re_estimate_f_with_the_student_at_the_teachers_size(tmp_path):
     """--rounds R: the student re-estimates F R - 1 times, matching at the teacher's long side as the first round
-    did, not at its conf's run size (960), which would make every later round's F another protocol's."""
+    did, not at its conf's run size (960), which would make every later round's F another protocol's; refused
+    with bn_only, which trains no student."""
     conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"rounds": 3, "teacher": {"long_side": 480},
                                                                         "train": {"steps": 600}}), None, None)
     schedule = adapt.finetune_config(conf, tmp_path, tmp_path, [320, 256], "weights")["schedule"]
     assert schedule["bootstrap_every"] == 200 and schedule["bootstrap_long_side"] == 480
     single = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {}), None, None)
     assert "bootstrap_long_side" not in adapt.finetune_config(single, tmp_path, tmp_path, [320, 256], "weights")["schedule"]
+    with pytest.raises(ConfigError, match=r"'rounds' > 1.*bn_only trains none"):
+        adapt.check({**conf, "bn_only": True})
 
 
 def test_distill_trains_on_the_teachers_matches_and_refuses_what_has_none(indoor_320, tmp_path):

@@ -302,6 +302,9 @@ def check(conf, source="adapt conf"):
     if conf["train"]["loss"] == "distill" and conf["rounds"] > 1:
         raise config_io.ConfigError(f"{source}: 'rounds' > 1 re-estimates F with the student, and train.loss "
                                     "'distill' learns the fixed teacher's matches; use one of them.")
+    if conf["bn_only"] and conf["rounds"] > 1:
+        raise config_io.ConfigError(f"{source}: 'rounds' > 1 re-estimates F with the student, and bn_only trains "
+                                    "none (BatchNorm statistics only); use one of them.")
     if conf["pairs"]["retrieval"] not in extract_global.confs:
         raise config_io.ConfigError(f"{source}: 'pairs.retrieval' must be one of {sorted(extract_global.confs)}, "
                                     f"got {conf['pairs']['retrieval']!r}.")
