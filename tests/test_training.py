@@ -323,7 +323,7 @@ def test_iterative_bootstrapping_re_estimates_fundamentals_with_the_current_mode
     trainer.main(conf)
     refreshed = output / "bootstrap-0-step000002.h5"
     assert refreshed.exists()
-    assert len(read_supervision(refreshed, accepted_only=False)) == 6
+    assert len(read_supervision(refreshed, accepted_only=False)) == len(parse_pairs(pairs))
     # one checkpoint per step, the boundary's included (it used to be written again after the refresh)
     assert [r["step"] for r in _log(output) if r["kind"] == "checkpoint"] == [2, 4]
     # the round's file follows from the step: a run resumed after the boundary trains on it, unchanged

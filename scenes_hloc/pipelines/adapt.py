@@ -174,9 +174,9 @@ def finetune_config(conf, output, image_dir, image_size, update):
                                   "threshold": conf["guard"]["threshold"],
                                   "min_inliers": conf["bootstrap"]["min_inliers"]}
         config["schedule"].update(eval_every=train["eval_every"], keep_best="inliers")
-        if round_length(conf):
-            config["schedule"].update(bootstrap_every=round_length(conf),
-                                      bootstrap_long_side=conf["teacher"]["long_side"])
+        every = round_length(conf)
+        if every:
+            config["schedule"].update(bootstrap_every=every, bootstrap_long_side=conf["teacher"]["long_side"])
     return config
 
 
@@ -465,9 +465,9 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
                f"No {candidate} checkpoint beat the base on the held-out pairs: **the output is the base**, unchanged.")
     frozen = f"BatchNorm {conf['train']['batchnorm']}" if "bn_only" in rows else "the detector frozen"
     control = "; bn_only = the same steps with BatchNorm statistics only (no weight update)" if "bn_only" in rows else ""
-    rounds = ""
-    if round_length(conf):
-        refreshed = ", ".join(map(str, range(round_length(conf), conf["train"]["steps"], round_length(conf))))
+    rounds, every = "", round_length(conf)
+    if every:
+        refreshed = ", ".join(map(str, range(every, conf["train"]["steps"], every)))
         rounds = f" in {conf['rounds']} rounds (F re-estimated by the student at step {refreshed})"
     markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
                 f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
