@@ -66,9 +66,10 @@ def evaluate_matches(kpts0, kpts1, info0, info1, epi_threshold=5e-4, ransac_thre
 
 
 def summarize(rows):
-    """The paper's table entries (percentages and median degrees) from per-pair rows."""
-    err_R = np.array([r["err_R"] for r in rows], dtype=np.float64)
-    err_t = np.array([r["err_t"] for r in rows], dtype=np.float64)
+    """The paper's table entries (percentages and median degrees) from per-pair rows, as ``evaluate_matches``
+    gives them or as ``main``'s JSON holds them (a failed pose as null)."""
+    err_R, err_t = (np.array([math.inf if r[key] is None else r[key] for r in rows], dtype=np.float64)
+                    for key in ("err_R", "err_t"))
     aucs = pose_auc(np.maximum(err_R, err_t), THRESHOLDS)
     matched = [r["precision"] for r in rows if r["precision"] is not None]
     summary = {"n_pairs": len(rows)}

@@ -36,8 +36,11 @@ def _images(collection, tmp_path):
 
 def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tmp_path, fast_base):
     images, output = _images(indoor_320, tmp_path), tmp_path / "adapted"
-    posed = {"eval_model": indoor_320 / "sparse",
-             "eval_pairs": write_pairs(tmp_path / "test-pairs.txt", parse_pairs(indoor_320 / "pairs-test.txt")[:3])}
+    # two pairs among training images, one with a held-out image: the pose benchmark reports both apart
+    held_out = set(adapt.split_names(sorted(p.name for p in images.iterdir()), SMALL["holdout"])[1])
+    eval_pairs = ([pair for pair in parse_pairs(indoor_320 / "pairs-train.txt") if not held_out & set(pair)][:2]
+                  + [pair for pair in parse_pairs(indoor_320 / "pairs-test.txt") if held_out & set(pair)][:1])
+    posed = {"eval_model": indoor_320 / "sparse", "eval_pairs": write_pairs(tmp_path / "test-pairs.txt", eval_pairs)}
     iterative = {**SMALL, "rounds": 2}
     result = adapt.main(iterative, images, output, **posed)
     saved = json.loads((output / "adapted.json").read_text())
@@ -48,6 +51,7 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     assert set(result["rows"]) == {"base", "bn_only", "adapted"}
     for row in result["rows"].values():
         assert row["agreement"]["n_pairs"] == 3 and row["sfm"]["images"] <= 6 and "auc@10" in row["pose"]
+        assert [subset["n_pairs"] for subset in row["pose"]["subsets"].values()] == [2, 1]
     # the guard scored the base (step 0) and every step; the run's best is what adapted.json points at
     records = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records if r["kind"] == "eval"] == [0, 1, 2]
@@ -56,6 +60,7 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     assert read_supervision(output / "runs" / "adapted" / "bootstrap-0-step000001.h5")
     report = (output / "report.md").read_text()
     assert "| bn_only |" in report and "| adapted |" in report and "AUC@10" in report
+    assert "pairs among training images (2) | AUC@10, pairs with a held-out image (1) |" in report
     assert "2 steps at 160x128 in 2 rounds (F re-estimated by the student at step 1)" in report
     assert (output / "matches_base.png").stat().st_size > 1000 and (output / "matches_adapted.png").exists()
     # the control moved BatchNorm statistics only
@@ -66,7 +71,10 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
 
     # rerunning the command resumes (here: finds everything done); another setting is refused, naming it
     written = (output / "model.pt").stat().st_mtime_ns
+    pose_file = output / "report" / "base" / "pose.json"  # as folders from before the split by subset kept it
+    pose_file.write_text(json.dumps({k: v for k, v in json.loads(pose_file.read_text()).items() if k != "pairs"}))
     adapt.main(iterative, images, output, **posed)
+    assert len(json.loads(pose_file.read_text())["pairs"]) == 3
     assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written
     with pytest.raises(ConfigError, match=r"adapt-config\.json.*train\.lr: 3e-05 -> 0\.001"):
         adapt.main({**iterative, "train": {**SMALL["train"], "lr": 1e-3}}, images, output)

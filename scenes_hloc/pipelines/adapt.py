@@ -18,7 +18,8 @@
    CONF --weights OUTPUT/model.pt`` and ``match_dense`` use it as it is) and ``report.md`` with its PNGs:
    the held-out measures that need no ground truth (agreement with the held-out F, a pycolmap
    reconstruction of the held-out images) and, with ``eval_model`` / ``eval_pairs``, the relative-pose
-   benchmark, each for the base, the BatchNorm-only control and the adapted model.
+   benchmark (over all its pairs, and apart over those among training images and those with a held-out image),
+   each for the base, the BatchNorm-only control and the adapted model.
 
 Every step resumes: rerunning the same command after a kill continues where it stopped; another configuration
 into an existing output folder is refused, naming what changed. Under ``torchrun --nproc_per_node K`` the
@@ -224,6 +225,18 @@ def cached(path, compute):
     return value
 
 
+def pose_by_subset(measured, holdout_names):
+    """The pose benchmark's summary over all its pairs, with ``subsets``: the summaries over the pairs among
+    training images and over those with a held-out image (None where there are none). The fine-tuning saw the
+    training images and the guard sees only the held-out ones, so the two can disagree."""
+    held_out = set(holdout_names)
+    split = {"training": [], "held_out": []}
+    for row in measured["pairs"]:
+        split["held_out" if held_out & set(row["pair"].split(" ")) else "training"].append(row)
+    return {**{k: v for k, v in measured.items() if k != "pairs"},
+            "subsets": {name: evaluate.summarize(rows) if rows else None for name, rows in split.items()}}
+
+
 def match_picture(path, image_dir, pair, F, matcher_conf, weights, threshold, title):
     image0, image1 = (read_image(Path(image_dir) / name) for name in pair)
     conf = get_conf(matcher_conf, weights=str(weights))
@@ -242,9 +255,16 @@ def report_table(rows):
                      f"{held['matches']:.1f} | {sfm['registered']}/{sfm['images']} | {sfm['points']} | "
                      f"{fmt(sfm['track_length'], '.2f')} | {fmt(sfm['reprojection_error_px'], '.2f')} |")
     if all("pose" in row for row in rows.values()):
-        lines += ["", "| model | AUC@5 | AUC@10 | AUC@20 | P (%) |", "|---|---|---|---|---|"]
-        lines += [f"| {name} | {row['pose']['auc@5']:.1f} | {row['pose']['auc@10']:.1f} | {row['pose']['auc@20']:.1f} "
-                  f"| {row['pose']['precision']:.1f} |" for name, row in rows.items()]
+        subsets = next(iter(rows.values()))["pose"]["subsets"]
+        count = (lambda name: subsets[name]["n_pairs"] if subsets[name] else 0)
+        lines += ["", f"| model | AUC@5 | AUC@10 | AUC@20 | P (%) | AUC@10, pairs among training images "
+                      f"({count('training')}) | AUC@10, pairs with a held-out image ({count('held_out')}) |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, row in rows.items():
+            pose = row["pose"]
+            by_subset = " | ".join(fmt(subset and subset["auc@10"], ".1f") for subset in pose["subsets"].values())
+            lines.append(f"| {name} | {pose['auc@5']:.1f} | {pose['auc@10']:.1f} | {pose['auc@20']:.1f} "
+                         f"| {pose['precision']:.1f} | {by_subset} |")
     return "\n".join(lines)
 
 
@@ -440,9 +460,12 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
         }
         lap(f"held-out measures of {row}")
         if eval_model is not None:
-            rows[row]["pose"] = cached(folder / "pose.json", lambda: {
-                k: v for k, v in evaluate.main(image_dir, eval_model, eval_pairs, conf=base_conf, weights=row_weights,
-                                               device=device).items() if k != "pairs"})
+            pose_file = folder / "pose.json"
+            measured = json.loads(pose_file.read_text()) if pose_file.exists() else {}
+            if "pairs" not in measured:  # folders from before the split by subset kept the summary alone
+                measured = evaluate.main(image_dir, eval_model, eval_pairs, conf=base_conf, weights=row_weights,
+                                         output=pose_file, device=device)
+            rows[row]["pose"] = pose_by_subset(measured, holdout_names)
             lap(f"pose benchmark of {row}")
 
     # the output: the candidate the guard keeps
