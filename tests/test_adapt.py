@@ -73,6 +73,10 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     written = (output / "model.pt").stat().st_mtime_ns
     pose_file = output / "report" / "base" / "pose.json"  # as folders from before the split by subset kept it
     pose_file.write_text(json.dumps({k: v for k, v in json.loads(pose_file.read_text()).items() if k != "pairs"}))
+    recorded = output / "adapt-config.json"  # as folders from before train.loss recorded their conf
+    older = json.loads(recorded.read_text())
+    del older["conf"]["train"]["loss"]
+    recorded.write_text(json.dumps(older))
     adapt.main(iterative, images, output, **posed)
     assert len(json.loads(pose_file.read_text())["pairs"]) == 3
     assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written

@@ -358,7 +358,9 @@ def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_
         recorded = output / "adapt-config.json"
         current = json.loads(json.dumps({"conf": conf, "inputs": inputs}))
         if recorded.exists():
-            config_io.check_unchanged(json.loads(recorded.read_text()), current, str(recorded))
+            # a key the folder's record lacks and the conf holds at its default is an option added since
+            config_io.check_unchanged(json.loads(recorded.read_text()), current, str(recorded),
+                                      defaults={"conf": confs["default"]})
         distributed.barrier()
         if distributed.is_main():
             with atomic_write(recorded) as tmp:
