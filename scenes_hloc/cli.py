@@ -77,6 +77,7 @@ def _adapt(args):
         "bootstrap": {"min_matches": args.min_matches, "min_inliers": args.min_inliers},
         "train": {"steps": args.steps, "lr": args.lr, "long_side": args.long_side, "batchnorm": args.batchnorm,
                   "seed": args.seed, "loss": args.loss},
+        "guard": {"score": args.guard_score},
     }
     conf = {section: ({k: v for k, v in values.items() if v is not None} if isinstance(values, dict) else values)
             for section, values in options.items() if values is not None}
@@ -267,6 +268,7 @@ def build_parser():
                       help="score on the test pairs (default) or on the validation trajectory (to choose settings)")
     demo.set_defaults(run=_demo)
 
+    from .evaluate import AGREEMENT_KEYS
     from .pipelines.adapt import confs as adapt_confs
     defaults = adapt_confs["default"]
     adapt = commands.add_parser(
@@ -312,6 +314,9 @@ def build_parser():
     adapt.add_argument("--loss", choices=["epipolar", "distill"],
                        help="'epipolar': SCENES' losses on the teacher's F; 'distill': the correspondence losses on the "
                             f"teacher's inlier matches (default {defaults['train']['loss']})")
+    adapt.add_argument("--guard-score", choices=[k for k in AGREEMENT_KEYS if k != "n_pairs"],
+                       help="the held-out score that the guard keeps the best checkpoint by (default "
+                            f"{defaults['guard']['score']}; folders made before this option: inliers)")
     adapt.add_argument("--bn-only", action="store_true",
                        help="only re-estimate BatchNorm statistics on the images (no weight update)")
     adapt.add_argument("--eval-model", type=Path, help="COLMAP model with poses for the report's pose benchmark")

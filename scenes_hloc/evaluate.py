@@ -211,23 +211,43 @@ def main(image_dir, model, pairs, features=None, matches=None, conf=None, weight
     return results
 
 
-AGREEMENT_KEYS = ("n_pairs", "agreement", "inliers", "inlier_ratio", "matches", "median_error_px")
+AGREEMENT_KEYS = ("n_pairs", "agreement", "inliers", "inlier_ratio", "matches", "median_error_px",
+                  "fit_uncertainty_px")
+LOWER_IS_BETTER = {"median_error_px", "fit_uncertainty_px", "median_rot", "median_trans"}
+
+
+def better(key, score, than):
+    """Whether ``score`` beats ``than`` on the summary key ``key`` (errors and uncertainties: lower; an absent
+    score, None, loses)."""
+    if score is None or than is None:
+        return than is None and score is not None
+    return score < than if key in LOWER_IS_BETTER else score > than
 
 
 def agreement_row(kpts0, kpts1, F, threshold, min_inliers):
+    """One pair's matches [M, 2] against a reference F: inlier count and ratio (within ``threshold`` px of both
+    epipolar lines), median error and ``fit_uncertainty_px``: the median error over the square root of the
+    inlier count. An F fitted to the inliers is as uncertain as their error spread over the root of their number,
+    so fewer, more precise matches and more, looser ones compare on one scale; it is bounded by ``threshold`` (a
+    pair without inliers counts as one inlier at the threshold)."""
     errors = epipolar_errors(kpts0, kpts1, F)
     inliers = int((errors <= threshold).sum())
+    median = float(np.median(errors)) if len(errors) else None
+    spread = threshold if median is None else min(median, threshold)
     return {"matches": len(errors), "inliers": inliers, "inlier_ratio": inliers / len(errors) if len(errors) else 0.0,
-            "agreed": inliers >= min_inliers, "median_error_px": float(np.median(errors)) if len(errors) else None}
+            "agreed": inliers >= min_inliers, "median_error_px": median,
+            "fit_uncertainty_px": spread / math.sqrt(max(inliers, 1))}
 
 
 def summarize_agreement(rows):
-    """Means over pairs; ``agreement`` is the share (%) of pairs with at least ``min_inliers`` inliers."""
+    """Means over pairs; ``agreement`` is the share (%) of pairs with at least ``min_inliers`` inliers;
+    ``median_error_px`` the median of the pairs' medians."""
     mean = (lambda key: float(np.mean([r[key] for r in rows])) if rows else 0.0)
     errors = [r["median_error_px"] for r in rows if r["median_error_px"] is not None]
     return {"n_pairs": len(rows), "agreement": 100 * mean("agreed"), "inliers": mean("inliers"),
             "inlier_ratio": 100 * mean("inlier_ratio"), "matches": mean("matches"),
-            "median_error_px": float(np.median(errors)) if errors else None}
+            "median_error_px": float(np.median(errors)) if errors else None,
+            "fit_uncertainty_px": mean("fit_uncertainty_px")}
 
 
 def agreement(image_dir, fundamentals, conf, weights=None, threshold=1.0, min_inliers=20, output=None, device=None):

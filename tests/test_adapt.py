@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from scenes_hloc import models
+from scenes_hloc import evaluate, models
 from scenes_hloc.cli import main as cli_main
 from scenes_hloc.config import ConfigError
 from scenes_hloc.io.pairs import parse_pairs, write_pairs
@@ -54,7 +54,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
         assert [subset["n_pairs"] for subset in row["pose"]["subsets"].values()] == [2, 1]
     # the guard scored the base (step 0) and every step; the run's best is what adapted.json points at
     records = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records if r["kind"] == "eval"] == [0, 1, 2]
+    scored = {r["step"]: r["fit_uncertainty_px"] for r in records if r["kind"] == "eval"}
+    assert list(scored) == [0, 1, 2] and saved["best_step"] == min(scored, key=scored.get)  # lower is better
     assert (saved["selected"] == "base") == (saved["best_step"] == 0)
     # the second round's F came from the student at step 1, and the report says so
     assert read_supervision(output / "runs" / "adapted" / "bootstrap-0-step000001.h5")
@@ -82,6 +83,11 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written
     with pytest.raises(ConfigError, match=r"adapt-config\.json.*train\.lr: 3e-05 -> 0\.001"):
         adapt.main({**iterative, "train": {**SMALL["train"], "lr": 1e-3}}, images, output)
+    # a folder from before guard.score was scored by inliers: the new default is a change, refused
+    del older["conf"]["guard"]["score"]
+    recorded.write_text(json.dumps(older))
+    with pytest.raises(ConfigError, match=r"guard\.score: '<absent>' -> 'fit_uncertainty_px'"):
+        adapt.main(iterative, images, output, **posed)
 
 
 def test_a_student_that_never_beats_the_base_leaves_the_base(indoor_320, tmp_path, fast_base):
@@ -115,6 +121,8 @@ def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_
     assert not (tmp_path / "out-unrelated" / "supervision-train.h5").exists()
     with pytest.raises(ValueError, match="eval_model and eval_pairs go together"):
         adapt.main(SMALL, images, tmp_path / "out-eval", eval_model=indoor_320 / "sparse")
+    with pytest.raises(ConfigError, match=r"'guard\.score' must be one of \[.*'fit_uncertainty_px'\], got 'auc@10'"):
+        adapt.main({**SMALL, "guard": {"score": "auc@10"}}, images, tmp_path / "out-score")
     # the command line: one line naming the problem, exit status 1
     assert cli_main(["adapt", "--images", str(few), "--output", str(tmp_path / "cli")]) == 1
     assert "holds 3 images" in capsys.readouterr().err
@@ -129,8 +137,9 @@ def test_bn_only_from_the_command_line(indoor_320, tmp_path, fast_base, capsys):
     assert code == 0, capsys.readouterr().err
     saved = json.loads((output / "adapted.json").read_text())
     assert set(saved["rows"]) == {"base", "bn_only"} and saved["selected"] in ("bn_only", "base")
-    assert (saved["selected"] == "bn_only") == (saved["rows"]["bn_only"]["agreement"]["inliers"]
-                                                > saved["rows"]["base"]["agreement"]["inliers"])
+    score = adapt.confs["default"]["guard"]["score"]
+    assert (saved["selected"] == "bn_only") == evaluate.better(score, saved["rows"]["bn_only"]["agreement"][score],
+                                                               saved["rows"]["base"]["agreement"][score])
     assert "| bn_only |" in (output / "report.md").read_text() and not (output / "runs" / "adapted").exists()
 
 

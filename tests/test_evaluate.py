@@ -119,3 +119,28 @@ def test_keypoints_outside_the_camera_and_resized_images_are_named(tmp_path):
         cv2.imwrite(str(tmp_path / name), np.zeros((240, 320), np.uint8))
     with pytest.raises(ValueError, match=r"000\.png is 320x240 px but its camera in .* is 640x480"):
         evaluate.main(tmp_path, model, pairs, conf="sift")
+
+
+def test_fit_uncertainty_weighs_precision_against_count():
+    """Under a horizontal-stereo F (epipolar lines y1 = y0) a match's error is its vertical offset: 100 matches
+    at 0.5 px and 400 at 1 px fit F equally well (0.05 px), a pair without inliers counts as one inlier at the
+    threshold, and the guard's comparison runs each key its own way."""
+    F = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+    def row(count, offset, threshold=2.0):
+        kpts0 = np.stack([np.linspace(10, 600, count), np.linspace(10, 400, count)], 1)
+        return evaluate.agreement_row(kpts0, kpts0 + [3.0, offset], F, threshold, min_inliers=20)
+
+    precise, loose = row(100, 0.5), row(400, 1.0)
+    assert (precise["inliers"], loose["inliers"]) == (100, 400) and precise["median_error_px"] == pytest.approx(0.5)
+    assert precise["fit_uncertainty_px"] == pytest.approx(0.05) and loose["fit_uncertainty_px"] == pytest.approx(0.05)
+    assert row(400, 0.5)["fit_uncertainty_px"] == pytest.approx(0.025)
+    outliers = row(50, 5.0)
+    assert outliers["inliers"] == 0 and outliers["fit_uncertainty_px"] == pytest.approx(2.0)
+    empty = evaluate.agreement_row(np.zeros((0, 2)), np.zeros((0, 2)), F, 2.0, 20)
+    assert empty["median_error_px"] is None and empty["fit_uncertainty_px"] == pytest.approx(2.0)
+    summary = evaluate.summarize_agreement([precise, row(400, 0.5)])
+    assert summary["fit_uncertainty_px"] == pytest.approx(0.0375) and summary["inliers"] == 250
+    assert evaluate.better("fit_uncertainty_px", 0.02, 0.05) and not evaluate.better("fit_uncertainty_px", 0.05, 0.02)
+    assert evaluate.better("inliers", 300, 200) and not evaluate.better("inliers", 200, 200)
+    assert evaluate.better("median_error_px", 0.5, None) and not evaluate.better("median_error_px", None, 0.5)

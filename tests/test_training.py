@@ -119,17 +119,17 @@ def test_frozen_batchnorm_trains_weights_and_keeps_the_statistics(indoor_320, tm
 
 def test_keep_best_scores_the_start_and_keeps_the_best_checkpoint(indoor_320, tmp_path):
     """Agreement with reference F's (here from the poses) at step 0 and at every evaluation; best.pt is the
-    checkpoint of the highest score, the starting weights included."""
+    checkpoint of the best score (for an uncertainty, the lowest), the starting weights included."""
     from scenes_hloc.pipelines.adapt import pose_supervision
     reference = pose_supervision(indoor_320 / "sparse", indoor_320 / "pairs-test.txt", tmp_path / "reference.h5")
     output = tmp_path / "run"
     trainer.main(_config(indoor_320, output, steps=2, data={"eval": {
         "collection": str(indoor_320), "supervision": "bootstrap", "bootstrap": str(reference), "max_pairs": 2,
-        "threshold": 2.0}}, schedule={"eval_every": 1, "keep_best": "inliers"}))
-    evals = {r["step"]: r["inliers"] for r in _log(output) if r["kind"] == "eval"}
+        "threshold": 2.0}}, schedule={"eval_every": 1, "keep_best": "fit_uncertainty_px"}))
+    evals = {r["step"]: r["fit_uncertainty_px"] for r in _log(output) if r["kind"] == "eval"}
     assert sorted(evals) == [0, 1, 2]
-    best_step, best_score = trainer.best_evaluation(output, "inliers")
-    assert best_score == max(evals.values()) and evals[best_step] == best_score
+    best_step, best_score = trainer.best_evaluation(output, "fit_uncertainty_px")
+    assert best_score == min(evals.values()) and evals[best_step] == best_score
     assert read_checkpoint(output / "best.pt")[1]["meta"]["step"] == best_step
     with pytest.raises(ConfigError, match=r"'schedule\.keep_best' must be one of .*'inliers'.* got 'auc@10'"):
         trainer.load_config(_config(indoor_320, output, data={"eval": {

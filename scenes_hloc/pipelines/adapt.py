@@ -9,9 +9,9 @@
    (weak supervision). Held-out pairs get F the same way: the reference of the guard.
 3. fine-tuning: the SCENES losses from the base (``train.loss: distill``: the original correspondence losses on
    the teacher's RANSAC inliers instead, a distillation of the teacher: beyond the paper); the student is scored
-   on the held-out pairs against their F (inliers per pair) at the start and every ``eval_every`` steps, and the
-   best checkpoint is kept, the base included: when no checkpoint beats the base, the output is the base and
-   says so.
+   on the held-out pairs against their F (``guard.score``, by default the F-fit uncertainty: per pair the median
+   epipolar error over the root of the inlier count) at the start and every ``eval_every`` steps, and the best
+   checkpoint is kept, the base included: when no checkpoint beats the base, the output is the base and says so.
 4. the control: the same steps with BatchNorm statistics re-estimated and no weight update (``--bn-only``
    makes that the output: a cheap adaptation in its own right, kept only where it beats the base too).
 5. ``OUTPUT/model.pt``, ``OUTPUT/adapted.json`` (``{"conf", "weights", ...}``: ``scenes-hloc evaluate --conf
@@ -71,10 +71,16 @@ confs = {
         "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": 3e-5, "lambda": 0.5,
                   "batchnorm": "frozen", "eval_every": 100, "seed": 0,
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
-        "guard": {"threshold": 2.0, "max_pairs": 8},  # px at a long side of 640; held-out pairs scored
+        # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
+        # candidate's F-fit uncertainty (median error over the root of the inliers: counts and precision on one
+        # scale, where the inlier count favours a base whose own matches made the held-out F)
+        "guard": {"threshold": 2.0, "max_pairs": 8, "score": "fit_uncertainty_px"},
         "bn_only": False,
     },
 }
+
+# what a folder did for a key that its record lacks (added since): the default, except where the default changed
+RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"}}, "adapt record defaults")
 
 
 def list_collection(image_dir):
@@ -174,7 +180,7 @@ def finetune_config(conf, output, image_dir, image_size, update):
                                   "bootstrap": "supervision-holdout.h5", "max_pairs": conf["guard"]["max_pairs"],
                                   "threshold": conf["guard"]["threshold"],
                                   "min_inliers": conf["bootstrap"]["min_inliers"]}
-        config["schedule"].update(eval_every=train["eval_every"], keep_best="inliers")
+        config["schedule"].update(eval_every=train["eval_every"], keep_best=conf["guard"]["score"])
         every = round_length(conf)
         if every:
             config["schedule"].update(bootstrap_every=every, bootstrap_long_side=conf["teacher"]["long_side"])
@@ -246,13 +252,14 @@ def match_picture(path, image_dir, pair, F, matcher_conf, weights, threshold, ti
 
 def report_table(rows):
     """Markdown table of the measures of every row."""
-    lines = ["| model | agreement (%) | inliers / pair | inlier ratio (%) | matches / pair | SfM registered | "
-             "points | track length | reproj. error (px) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| model | agreement (%) | inliers / pair | inlier ratio (%) | matches / pair | fit uncertainty (px) | "
+             "SfM registered | points | track length | reproj. error (px) |", "|---|---|---|---|---|---|---|---|---|---|"]
     fmt = (lambda v, spec: "–" if v is None else format(v, spec))
     for name, row in rows.items():
         held, sfm = row["agreement"], row["sfm"]
         lines.append(f"| {name} | {held['agreement']:.1f} | {held['inliers']:.1f} | {held['inlier_ratio']:.1f} | "
-                     f"{held['matches']:.1f} | {sfm['registered']}/{sfm['images']} | {sfm['points']} | "
+                     f"{held['matches']:.1f} | {fmt(held['fit_uncertainty_px'], '.4f')} | "
+                     f"{sfm['registered']}/{sfm['images']} | {sfm['points']} | "
                      f"{fmt(sfm['track_length'], '.2f')} | {fmt(sfm['reprojection_error_px'], '.2f')} |")
     if all("pose" in row for row in rows.values()):
         subsets = next(iter(rows.values()))["pose"]["subsets"]
@@ -313,6 +320,9 @@ def check(conf, source="adapt conf"):
     number(conf["pairs"]["sequential"], "pairs.sequential", source, integer=True, minimum=0)
     number(conf["guard"]["threshold"], "guard.threshold", source, above=0)
     number(conf["guard"]["max_pairs"], "guard.max_pairs", source, integer=True, minimum=1)
+    scores = [key for key in evaluate.AGREEMENT_KEYS if key != "n_pairs"]
+    if conf["guard"]["score"] not in scores:
+        raise config_io.ConfigError(f"{source}: 'guard.score' must be one of {scores}, got {conf['guard']['score']!r}.")
     number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
     number(conf["teacher"]["long_side"], "teacher.long_side", source, integer=True, minimum=64)
     number(conf["train"]["eval_every"], "train.eval_every", source, integer=True, minimum=1)
@@ -360,7 +370,7 @@ def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_
         if recorded.exists():
             # a key the folder's record lacks and the conf holds at its default is an option added since
             config_io.check_unchanged(json.loads(recorded.read_text()), current, str(recorded),
-                                      defaults={"conf": confs["default"]})
+                                      defaults={"conf": RECORD_DEFAULTS})
         distributed.barrier()
         if distributed.is_main():
             with atomic_write(recorded) as tmp:
@@ -426,7 +436,7 @@ def _adapt(conf, image_dir, output, pairs, model, eval_model, eval_pairs, device
         config = finetune_config(conf, output, image_dir, image_size, "weights")
         trainer.main(config, resume=True, device=device)
         run = Path(config["output"])
-        best_step = trainer.best_evaluation(run, "inliers")[0]
+        best_step = trainer.best_evaluation(run, conf["guard"]["score"])[0]
         weights["adapted"] = run / "best.pt"
         scores = {"base": run / "eval" / "step000000.json", "adapted": run / "eval" / f"step{best_step:06d}.json"}
 
@@ -456,7 +466,7 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
             image_dir, holdout, base_conf, row_weights, conf["guard"]["threshold"], conf["bootstrap"]["min_inliers"],
             device=device))
         rows[row] = {
-            "agreement": {k: held[k] for k in evaluate.AGREEMENT_KEYS},
+            "agreement": {k: held.get(k) for k in evaluate.AGREEMENT_KEYS},  # scores of older folders: absent
             "sfm": cached(folder / "sfm.json", lambda: sfm_summary(folder / "sfm", image_dir, scored, paired,
                                                                     base_conf, row_weights, device)),
         }
@@ -473,7 +483,8 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
     # the output: the candidate the guard keeps
     candidate = "bn_only" if conf["bn_only"] else "adapted"
     if conf["bn_only"]:
-        kept = rows["bn_only"]["agreement"]["inliers"] > rows["base"]["agreement"]["inliers"]
+        score = conf["guard"]["score"]
+        kept = evaluate.better(score, rows["bn_only"]["agreement"][score], rows["base"]["agreement"][score])
         best_step = conf["train"]["steps"] if kept else 0
     else:
         kept = best_step > 0
@@ -486,7 +497,7 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
         pair = next(iter(holdout))
         match_picture(output / f"matches_{row}.png", image_dir, pair, holdout[pair], base_conf, weights[row],
                       conf["guard"]["threshold"], f"{row} (against the held-out F)")
-    verdict = (f"The guard kept **{selected}** (best held-out inliers at step {best_step})." if kept else
+    verdict = (f"The guard kept **{selected}** (best held-out {conf['guard']['score']} at step {best_step})." if kept else
                f"No {candidate} checkpoint beat the base on the held-out pairs: **the output is the base**, unchanged.")
     frozen = f"BatchNorm {conf['train']['batchnorm']}" if "bn_only" in rows else "the detector frozen"
     control = "; bn_only = the same steps with BatchNorm statistics only (no weight update)" if "bn_only" in rows else ""
@@ -500,7 +511,8 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
                 f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}{rounds}, {frozen}, "
                 f"{LOSS_NAMES[conf['train']['loss']]}.\n\n{verdict}\n\n"
                 f"Held-out pairs ({len(holdout)}) scored against their F (inliers within "
-                f"{conf['guard']['threshold']:.2f} px); SfM of their {len(paired)} images{control}.\n\n"
+                f"{conf['guard']['threshold']:.2f} px; the guard's score: {conf['guard']['score']}); SfM of their "
+                f"{len(paired)} images{control}.\n\n"
                 f"{report_table(rows)}\n\n"
                 f"Pictures: {', '.join(f'matches_{r}.png' for r in ('base', candidate))} (green: within the threshold "
                 "of the held-out F).\n")

@@ -74,7 +74,8 @@ defaults = {
         "update": "weights",  # 'weights' (train) or 'batchnorm' (statistics only: no loss, no weight update)
         "batchnorm": "train",  # BatchNorm statistics while training weights: 'train' (re-estimated) or 'frozen'
     },
-    # keep_best: None, or the evaluation key (e.g. 'auc@10', 'inliers') whose best checkpoint becomes best.pt
+    # keep_best: None, or the evaluation key (e.g. 'auc@10', 'inliers', 'fit_uncertainty_px') whose best checkpoint
+    # becomes best.pt (the highest, or for errors and uncertainties the lowest: evaluate.better)
     # bootstrap_long_side: the long side the current model matches at when bootstrap_every re-estimates F (None:
     # its conf's run size; adapt sets its teachers' size, so that every round's F comes from matches at one size)
     "schedule": {"checkpoint_every": 100, "log_every": 10, "eval_every": 0, "bootstrap_every": 0,
@@ -756,7 +757,8 @@ def _checkpoint(conf, network, identity, optimizer, scheduler, step, output, wor
     if evaluate and key is not None:
         # the log holds the score before best.pt changes, so a crash between the two keeps them consistent
         best = best_evaluation(output, key)
-        if best is None or results[key] > best[1]:
+        from ..evaluate import better
+        if best is None or better(key, results[key], best[1]):
             write_checkpoint(output / "best.pt", _weights_payload(network, identity, conf, step))
             logger.info("Best checkpoint so far: step %d (%s %.3g)", step, key, results[key])
     plot_log(output)
