@@ -268,7 +268,7 @@ def build_parser():
                       help="score on the test pairs (default) or on the validation trajectory (to choose settings)")
     demo.set_defaults(run=_demo)
 
-    from .evaluate import AGREEMENT_KEYS
+    from .evaluate import AGREEMENT_SCORES
     from .pipelines.adapt import confs as adapt_confs
     defaults = adapt_confs["default"]
     adapt = commands.add_parser(
@@ -314,7 +314,7 @@ def build_parser():
     adapt.add_argument("--loss", choices=["epipolar", "distill"],
                        help="'epipolar': SCENES' losses on the teacher's F; 'distill': the correspondence losses on the "
                             f"teacher's inlier matches (default {defaults['train']['loss']})")
-    adapt.add_argument("--guard-score", choices=[k for k in AGREEMENT_KEYS if k != "n_pairs"],
+    adapt.add_argument("--guard-score", choices=AGREEMENT_SCORES,
                        help="the held-out score that the guard keeps the best checkpoint by (default "
                             f"{defaults['guard']['score']}; folders made before this option: inliers)")
     adapt.add_argument("--bn-only", action="store_true",

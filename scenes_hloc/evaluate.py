@@ -213,6 +213,7 @@ def main(image_dir, model, pairs, features=None, matches=None, conf=None, weight
 
 AGREEMENT_KEYS = ("n_pairs", "agreement", "inliers", "inlier_ratio", "matches", "median_error_px",
                   "fit_uncertainty_px")
+AGREEMENT_SCORES = tuple(key for key in AGREEMENT_KEYS if key != "n_pairs")  # what a checkpoint can be kept by
 LOWER_IS_BETTER = {"median_error_px", "fit_uncertainty_px", "median_rot", "median_trans"}
 
 

@@ -320,9 +320,9 @@ def check(conf, source="adapt conf"):
     number(conf["pairs"]["sequential"], "pairs.sequential", source, integer=True, minimum=0)
     number(conf["guard"]["threshold"], "guard.threshold", source, above=0)
     number(conf["guard"]["max_pairs"], "guard.max_pairs", source, integer=True, minimum=1)
-    scores = [key for key in evaluate.AGREEMENT_KEYS if key != "n_pairs"]
-    if conf["guard"]["score"] not in scores:
-        raise config_io.ConfigError(f"{source}: 'guard.score' must be one of {scores}, got {conf['guard']['score']!r}.")
+    if conf["guard"]["score"] not in evaluate.AGREEMENT_SCORES:
+        raise config_io.ConfigError(f"{source}: 'guard.score' must be one of {list(evaluate.AGREEMENT_SCORES)}, got "
+                                    f"{conf['guard']['score']!r}.")
     number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
     number(conf["teacher"]["long_side"], "teacher.long_side", source, integer=True, minimum=64)
     number(conf["train"]["eval_every"], "train.eval_every", source, integer=True, minimum=1)

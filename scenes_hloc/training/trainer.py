@@ -209,7 +209,7 @@ def check_segment_and_band(loss, source):
 
 
 def check_evaluation(spec, keep_best, source):
-    from ..evaluate import AGREEMENT_KEYS, SUMMARY_KEYS
+    from ..evaluate import AGREEMENT_SCORES, SUMMARY_KEYS
     if spec is not None:
         if spec["supervision"] not in EVAL_SUPERVISIONS:
             raise config_io.ConfigError(f"{source}: 'data.eval.supervision' must be one of {EVAL_SUPERVISIONS}, got "
@@ -222,7 +222,8 @@ def check_evaluation(spec, keep_best, source):
         return
     if spec is None:
         raise config_io.ConfigError(f"{source}: 'schedule.keep_best' needs 'data.eval' (the pairs it is scored on).")
-    keys = [k for k in (SUMMARY_KEYS if spec["supervision"] == "pose" else AGREEMENT_KEYS) if k != "n_pairs"]
+    keys = ([k for k in SUMMARY_KEYS if k != "n_pairs"] if spec["supervision"] == "pose"
+            else list(AGREEMENT_SCORES))
     if keep_best not in keys:
         raise config_io.ConfigError(f"{source}: 'schedule.keep_best' must be one of {keys} for "
                                     f"'{spec['supervision']}' evaluation, got {keep_best!r}.")
