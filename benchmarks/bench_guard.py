@@ -28,15 +28,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from scenes_hloc import evaluate
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.io.supervision import read_supervision
-from scenes_hloc.matching import match_image_pair, read_image
-from scenes_hloc.models import get_conf, load_model
 from scenes_hloc.models.checkpoint import read_checkpoint
 from scenes_hloc.pipelines import adapt
 from scenes_hloc.training import bootstrap
@@ -45,18 +42,12 @@ SCORES = ("inliers", "median_error_px", "fit_uncertainty_px")  # the guard's can
 
 
 def held_out_matches(conf, weights, image_dir, pairs, cache):
-    """{pair: (kpts0 [M, 2], kpts1 [M, 2])} of a candidate on the pairs, as the guard's agreement matches them
-    (kept in the npz ``cache`` for reruns)."""
+    """``evaluate.match_pairs`` of a candidate on the pairs, as the guard's agreement matches them, kept in the npz
+    ``cache`` for reruns (one set of matches is scored against every reference)."""
     if cache.exists():
         stored = np.load(cache)
         return {pair: (stored[f"{i}/0"], stored[f"{i}/1"]) for i, pair in enumerate(pairs)}
-    matcher_conf = get_conf(conf, weights=weights)
-    matcher = load_model(matcher_conf["model"])
-    grayscale = matcher_conf["preprocessing"].get("grayscale", True)
-    matches = {}
-    for name0, name1 in tqdm(pairs, desc=Path(weights).name, unit="pair"):
-        image0, image1 = (read_image(Path(image_dir) / name, grayscale) for name in (name0, name1))
-        matches[(name0, name1)] = match_image_pair(matcher, image0, image1, matcher_conf["preprocessing"])[:2]
+    matches = evaluate.match_pairs(image_dir, pairs, conf, weights, desc=Path(weights).name)
     with atomic_write(cache) as tmp:
         with open(tmp, "wb") as handle:
             np.savez(handle, **{f"{i}/{k}": matches[pair][k] for i, pair in enumerate(pairs) for k in (0, 1)})

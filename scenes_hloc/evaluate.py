@@ -251,6 +251,22 @@ def summarize_agreement(rows):
             "fit_uncertainty_px": mean("fit_uncertainty_px")}
 
 
+def match_pairs(image_dir, pairs, conf, weights=None, device=None, desc="match"):
+    """{(name0, name1): (kpts0 [M, 2], kpts1 [M, 2])} in original-image pixels: a matcher ``conf`` (registry name
+    or dict, with ``weights``) on each pair of images in ``image_dir``."""
+    absent = sorted({n for pair in pairs for n in pair if not (Path(image_dir) / n).exists()})
+    if absent:
+        raise FileNotFoundError(f"Images missing from {image_dir}: {absent[:5]}")
+    conf = get_conf(conf, weights=weights)
+    matcher = load_model(conf["model"], device)
+    grayscale = conf["preprocessing"].get("grayscale", True)
+    matches = {}
+    for name0, name1 in tqdm(pairs, desc=desc, unit="pair"):
+        image0, image1 = (read_image(Path(image_dir) / name, grayscale) for name in (name0, name1))
+        matches[name0, name1] = match_image_pair(matcher, image0, image1, conf["preprocessing"])[:2]
+    return matches
+
+
 def agreement(image_dir, fundamentals, conf, weights=None, threshold=1.0, min_inliers=20, output=None, device=None):
     """How well a matcher's matches agree with reference F's: {AGREEMENT_KEYS..., "pairs": rows}.
 
@@ -260,17 +276,9 @@ def agreement(image_dir, fundamentals, conf, weights=None, threshold=1.0, min_in
     if not fundamentals:
         raise ValueError("agreement needs at least one pair with a reference fundamental matrix.")
     check_number(threshold, "threshold", "agreement", above=0)
-    conf = get_conf(conf, weights=weights)
-    absent = sorted({n for pair in fundamentals for n in pair if not (Path(image_dir) / n).exists()})
-    if absent:
-        raise FileNotFoundError(f"Images missing from {image_dir}: {absent[:5]}")
-    matcher = load_model(conf["model"], device)
-    grayscale = conf["preprocessing"].get("grayscale", True)
-    rows = []
-    for (name0, name1), F in tqdm(sorted(fundamentals.items()), desc="agreement", unit="pair"):
-        image0, image1 = (read_image(Path(image_dir) / name, grayscale) for name in (name0, name1))
-        kpts0, kpts1, _ = match_image_pair(matcher, image0, image1, conf["preprocessing"])
-        rows.append({"pair": f"{name0} {name1}", **agreement_row(kpts0, kpts1, F, threshold, min_inliers)})
+    matches = match_pairs(image_dir, sorted(fundamentals), conf, weights, device, desc="agreement")
+    rows = [{"pair": f"{name0} {name1}", **agreement_row(*matches[name0, name1], F, threshold, min_inliers)}
+            for (name0, name1), F in sorted(fundamentals.items())]
     results = {**summarize_agreement(rows), "pairs": rows}
     if output is not None:
         with atomic_write(output) as tmp:

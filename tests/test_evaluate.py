@@ -10,7 +10,9 @@ from scenes import two_view_scene
 from scenes_hloc import evaluate
 from scenes_hloc.io.colmap import write_posed_model
 from scenes_hloc.io.h5 import matches_from_indices, write_features, write_h5, write_matches
-from scenes_hloc.io.pairs import write_pairs
+from scenes_hloc.io.pairs import parse_pairs, write_pairs
+from scenes_hloc.io.supervision import read_supervision
+from scenes_hloc.pipelines.adapt import pose_supervision
 
 
 def _posed_collection(tmp_path, num_pairs=6, noise=0.0, seed=0):
@@ -144,3 +146,19 @@ def test_fit_uncertainty_weighs_precision_against_count():
     assert evaluate.better("fit_uncertainty_px", 0.02, 0.05) and not evaluate.better("fit_uncertainty_px", 0.05, 0.02)
     assert evaluate.better("inliers", 300, 200) and not evaluate.better("inliers", 200, 200)
     assert evaluate.better("median_error_px", 0.5, None) and not evaluate.better("median_error_px", None, 0.5)
+
+
+def test_agreement_scores_one_matching_per_pair_and_names_missing_images(tmp_path, indoor_320):
+    pairs = parse_pairs(indoor_320 / "pairs-test.txt")[:2]
+    write_pairs(tmp_path / "pairs.txt", pairs)
+    truth = read_supervision(pose_supervision(indoor_320 / "sparse", tmp_path / "pairs.txt", tmp_path / "gt.h5"))
+    images = indoor_320 / "images"
+    matches = evaluate.match_pairs(images, pairs, "sift")
+    assert sorted(matches) == sorted(pairs)
+    results = evaluate.agreement(images, truth, "sift", threshold=2.0, output=tmp_path / "agreement.json")
+    for row, pair in zip(results["pairs"], sorted(pairs)):  # the same matches, scored against the true F
+        assert row == {"pair": " ".join(pair), **evaluate.agreement_row(*matches[pair], truth[pair], 2.0, 20)}
+    assert results["agreement"] == 100.0 and results["median_error_px"] < 1.0
+    assert json.loads((tmp_path / "agreement.json").read_text())["n_pairs"] == 2
+    with pytest.raises(FileNotFoundError, match="missing.png"):
+        evaluate.match_pairs(images, [(pairs[0][0], "missing.png")], "sift")
