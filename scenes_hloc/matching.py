@@ -14,14 +14,18 @@ default_preprocessing = {"grayscale": True, "resize_max": None, "dfactor": 1}
 
 
 def read_image(path, grayscale=True):
-    """uint8 image [H, W] (grayscale) or [H, W, 3] RGB; a missing or unreadable file names the path."""
+    """uint8 image [H, W] (grayscale) or [H, W, 3] RGB of the stored pixels (EXIF orientation ignored); a missing
+    or unreadable file names the path."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"Image {path} does not exist.")
     if is_truncated_jpeg(path):
         raise ValueError(f"Image {path} is a truncated JPEG (no end-of-image marker): its decoded bottom would be "
                          "grey filler. Re-copy or remove it.")
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    # the stored pixels, as COLMAP and hloc read them: imread would turn an EXIF-rotated photograph (a phone's
+    # portrait shot) upright, and its keypoints would then lie in another frame than the camera's width and height
+    mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    image = cv2.imread(str(path), mode | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise ValueError(f"Could not decode image {path}.")
     return image if grayscale else image[..., ::-1].copy()

@@ -166,3 +166,23 @@ def test_raw_matches_keep_exact_points_of_images_in_several_pairs(tmp_path):
         np.testing.assert_allclose(k0, kpts0, atol=1e-5)
         np.testing.assert_allclose(k1, kpts1, atol=1e-5)
         np.testing.assert_allclose(s, scores)
+
+
+def test_images_are_read_as_stored_like_colmap_does_not_turned_by_exif(tmp_path):
+    from PIL import Image
+
+    from scenes_hloc.matching import read_image
+    pixels = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # orientation: a portrait shot stored landscape, shown turned 90 degrees clockwise
+    (tmp_path / "images").mkdir()
+    Image.fromarray(pixels).save(tmp_path / "images" / "portrait.jpg", exif=exif.tobytes(), quality=95)
+    gray, color = (read_image(tmp_path / "images" / "portrait.jpg", grayscale) for grayscale in (True, False))
+    assert gray.shape == (48, 64) and color.shape == (48, 64, 3)
+    assert np.abs(gray.astype(float) - pixels).mean() < 8  # the stored pixels, not their rotation
+    with pycolmap.Database.open(tmp_path / "database.db"):
+        pass  # a new, empty database
+    pycolmap.import_images(tmp_path / "database.db", tmp_path / "images", pycolmap.CameraMode.AUTO)
+    with pycolmap.Database.open(tmp_path / "database.db") as database:
+        camera, = database.read_all_cameras()
+    assert (camera.width, camera.height) == (64, 48)  # the frame keypoints and COLMAP's camera share

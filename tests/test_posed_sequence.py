@@ -104,7 +104,7 @@ def test_bad_sequences_are_refused(tmp_path):
         posed_sequence.main(source, tmp_path / "c", conf())
     (source / "CameraPose" / "Camera_007.txt").write_text((source / "CameraPose" / "Camera_006.txt").read_text())
     (source / "Images" / "Image_0007.pgm").write_bytes(b"not an image")
-    with pytest.raises(ValueError, match="Image_0007.pgm: not a readable image"):
+    with pytest.raises(ValueError, match=r"Could not decode image .*Image_0007\.pgm"):
         posed_sequence.main(source, tmp_path / "e", conf())
     cv2.imwrite(str(source / "Images" / "Image_0007.pgm"), np.zeros((240, 320), np.uint8))
     with pytest.raises(ValueError, match=r"Image_0007.pgm: size \(320, 240\), expected \(640, 480\)"):

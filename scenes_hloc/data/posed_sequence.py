@@ -28,6 +28,7 @@ from ..geometry import epipolar_errors, fundamental_from_pose, relative_pose, ro
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
+from ..matching import read_image
 from .prepare import write_image
 
 confs = {
@@ -112,9 +113,7 @@ def main(source, output, conf="visp_castle"):
     poses = [read_pose(path) for path in pose_paths]
     images = []
     for path in image_paths:
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise ValueError(f"{path}: not a readable image.")
+        image = read_image(path)
         if images and image.shape != images[0].shape:
             raise ValueError(f"{path}: size {image.shape[::-1]}, expected {images[0].shape[::-1]} like "
                              f"{image_paths[0].name} (one camera, one image size).")

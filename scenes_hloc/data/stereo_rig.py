@@ -24,6 +24,7 @@ from ..geometry import epipolar_errors, fundamental_from_pose
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
+from ..matching import read_image
 from .prepare import write_image
 
 confs = {
@@ -100,10 +101,8 @@ def main(source, output, conf="opencv_stereo"):
                          f"(at least one), found {len(lefts)} and {len(rights)}.")
     images, corners = [], []
     for left, right in tqdm(list(zip(lefts, rights)), desc="board corners", unit="pair"):
-        pair = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in (left, right)]
+        pair = [read_image(path) for path in (left, right)]
         for path, image in zip((left, right), pair):
-            if image is None:
-                raise ValueError(f"{path}: not a readable image.")
             first = images[0][0] if images else pair[0]
             if image.shape != first.shape:
                 raise ValueError(f"{path}: size {image.shape[::-1]}, expected {first.shape[::-1]} like "
