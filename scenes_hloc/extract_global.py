@@ -60,7 +60,8 @@ def list_images(image_dir, image_list=None):
         names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
                        if p.is_file() and p.suffix in IMAGE_SUFFIXES)
     if not names:
-        raise ValueError(f"No images found in {image_dir}" + (f" for list {image_list}." if image_list else "."))
+        raise ValueError(f"No images found in {image_dir}" + (f" for list {image_list}." if image_list else
+                                                              f" (looked for {', '.join(IMAGE_SUFFIXES)})."))
     return names
 
 

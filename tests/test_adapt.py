@@ -108,6 +108,14 @@ def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_
         shutil.copy(path, few / path.name)
     with pytest.raises(ValueError, match=r"few holds 3 images; adapting needs at least 8"):
         adapt.main(SMALL, few, tmp_path / "out-few")
+    shutil.copy(few / path.name, few / "IMG 0001 (copy).png")
+    with pytest.raises(ValueError, match=r"few: 1 image names hold whitespace.*'IMG 0001 \(copy\)\.png'"):
+        adapt.main(SMALL, few, tmp_path / "out-spaced")
+    (few / "IMG 0001 (copy).png").unlink()
+    (tmp_path / "tiff").mkdir()
+    (tmp_path / "tiff" / "scan.tif").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"No images found in .*tiff \(looked for \.jpg, \.png"):
+        adapt.main(SMALL, tmp_path / "tiff", tmp_path / "out-tiff")
     # a teacher that accepts no pair: the message says what was found, and nothing is half-written
     images, output = _images(indoor_320, tmp_path), tmp_path / "out-strict"
     strict = {**SMALL, "bootstrap": {"min_matches": 10 ** 6, "min_inliers": 8}}

@@ -86,6 +86,10 @@ RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers
 def list_collection(image_dir):
     """Sorted image names and their median long side (px)."""
     names = extract_global.list_images(image_dir)
+    spaced = [name for name in names if any(c.isspace() for c in name)]
+    if spaced:  # found now, not when the first pairs file is written after the retrieval
+        raise ValueError(f"{image_dir}: {len(spaced)} image names hold whitespace, which hloc's pairs files use "
+                         f"between names: {spaced[:5]}. Rename them.")
     if len(names) < MIN_IMAGES:
         raise ValueError(f"{image_dir} holds {len(names)} images; adapting needs at least {MIN_IMAGES} "
                          "that show the same places from several views.")
