@@ -1,14 +1,15 @@
 """Does ``adapt``'s guard keep the better model? Its choices under each reference F, checked against ground truth.
 
     python benchmarks/bench_guard.py --model SPARSE RUN [RUN ...] [--references teacher sift ...]
-                                     [--output outputs/bench_guard]
+                                     [--max-pairs N] [--output outputs/bench_guard]
 
 RUN is an ``adapt`` output folder of images that the COLMAP model SPARSE poses (the folders of
 ``benchmarks/bench_adapt.py --split val``, with its ``drone_seed-S_x2/sparse``). The guard scores a candidate's
 matches against a reference F (``evaluate.agreement_row``, inliers within ``guard.threshold`` px) over the first
-``guard.max_pairs`` held-out pairs that the reference supervises, and keeps a fine-tuned checkpoint only where it
-beats the base. Each RUN's base, its last checkpoint (``runs/adapted/last.pt``) and its BatchNorm-only control match
-every held-out pair once; those matches are scored against the F of every reference:
+``guard.max_pairs`` held-out pairs that the reference supervises (``--max-pairs``: another number, 0 all of
+them), and keeps a fine-tuned checkpoint only where it beats the base. Each RUN's base, its last checkpoint
+(``runs/adapted/last.pt``) and its BatchNorm-only control match every held-out pair once; those matches are scored
+against the F of every reference:
 
 - ``teacher``: the run's own held-out F (``supervision-holdout.h5``: RANSAC on the teacher's matches, the base
   itself by default, so the base agrees with them from the start);
@@ -74,6 +75,8 @@ def main():
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--model", type=Path, required=True, help="COLMAP model posing the runs' images")
     parser.add_argument("--references", nargs="+", default=["teacher", "sift", "ground-truth"])
+    parser.add_argument("--max-pairs", type=int, help="held-out pairs scored (default: the run's guard.max_pairs; "
+                        "0: every supervised one)")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_guard"))
     args = parser.parse_args()
     args.output.mkdir(parents=True, exist_ok=True)
@@ -90,6 +93,7 @@ def main():
         scale = long_side / adapt.REFERENCE_LONG_SIDE
         threshold = conf["guard"]["threshold"] * scale
         pairs = parse_pairs(run / "pairs-holdout.txt")
+        max_pairs = conf["guard"]["max_pairs"] if args.max_pairs is None else args.max_pairs
         adapted = run / "runs" / "adapted"
         candidates = {"base": conf["base"]["weights"], "bn_only": run / "runs" / "bn_only" / "model.pt",
                       "last": adapted / "last.pt"}
@@ -111,7 +115,7 @@ def main():
         for reference in args.references:
             fundamentals = reference_fundamentals(reference, run, recorded, args.model, args.output, scale)
             supervised = [pair for pair in pairs if pair in fundamentals]
-            scored = sorted(supervised)[:conf["guard"]["max_pairs"]]
+            scored = sorted(supervised)[:max_pairs or None]
             rows = {row: [evaluate.agreement_row(*matches[row][pair], fundamentals[pair], threshold,
                                                  conf["bootstrap"]["min_inliers"]) for pair in scored]
                     for row in candidates}
@@ -130,7 +134,8 @@ def main():
                                      f"{len(supervised)}) "
                                      f"| {score} | {values[0]:.4g} | {values[1]:.4g} | {keeps} | "
                                      f"{'yes' if keeps == right else 'no'} |")
-        with atomic_write(args.output / f"{run.name}.json") as tmp:
+        suffix = "" if args.max_pairs is None else f"_pairs-{args.max_pairs or 'all'}"
+        with atomic_write(args.output / f"{run.name}{suffix}.json") as tmp:
             tmp.write_text(json.dumps(result, indent=1, default=str))
     print("Relative-pose AUC@10 over the held-out pairs (the verdict)\n\n" + "\n".join(verdicts))
     print("\nThe guard's decisions (each challenger against the base)\n\n" + "\n".join(decisions))
