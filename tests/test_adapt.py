@@ -61,6 +61,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     assert read_supervision(output / "runs" / "adapted" / "bootstrap-0-step000001.h5")
     report = (output / "report.md").read_text()
     assert "| bn_only |" in report and "| adapted |" in report and "AUC@10" in report
+    held = result["rows"]["adapted"]["agreement"]  # both of the guard's candidate precision scores are shown
+    assert f"| {held['median_error_px']:.3f} | {held['fit_uncertainty_px']:.4f} |" in report
     assert "pairs among training images (2) | AUC@10, pairs with a held-out image (1) |" in report
     assert "2 steps at 160x128 in 2 rounds (F re-estimated by the student at step 1)" in report
     assert (output / "matches_base.png").stat().st_size > 1000 and (output / "matches_adapted.png").exists()

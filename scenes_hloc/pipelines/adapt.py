@@ -256,13 +256,15 @@ def match_picture(path, image_dir, pair, F, matcher_conf, weights, threshold, ti
 
 def report_table(rows):
     """Markdown table of the measures of every row."""
-    lines = ["| model | agreement (%) | inliers / pair | inlier ratio (%) | matches / pair | fit uncertainty (px) | "
-             "SfM registered | points | track length | reproj. error (px) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| model | agreement (%) | inliers / pair | inlier ratio (%) | matches / pair | median error (px) | "
+             "fit uncertainty (px) | SfM registered | points | track length | reproj. error (px) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     fmt = (lambda v, spec: "–" if v is None else format(v, spec))
     for name, row in rows.items():
         held, sfm = row["agreement"], row["sfm"]
         lines.append(f"| {name} | {held['agreement']:.1f} | {held['inliers']:.1f} | {held['inlier_ratio']:.1f} | "
-                     f"{held['matches']:.1f} | {fmt(held['fit_uncertainty_px'], '.4f')} | "
+                     f"{held['matches']:.1f} | {fmt(held['median_error_px'], '.3f')} | "
+                     f"{fmt(held['fit_uncertainty_px'], '.4f')} | "
                      f"{sfm['registered']}/{sfm['images']} | {sfm['points']} | "
                      f"{fmt(sfm['track_length'], '.2f')} | {fmt(sfm['reprojection_error_px'], '.2f')} |")
     if all("pose" in row for row in rows.values()):
