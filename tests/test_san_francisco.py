@@ -129,3 +129,6 @@ def test_bad_inputs_name_the_file(tmp_path):
     image_dir, poses = write_fixture(tmp_path / "track", rows=ROWS[:2])
     with pytest.raises(ValueError, match="track 'drive0' has a single location"):
         sf.main(image_dir, poses, tmp_path / "out")
+    image_dir, poses = write_fixture(tmp_path / "name", rows=[("east 00.png", *ROWS[0][1:]), *ROWS[1:]])
+    with pytest.raises(ValueError, match=r"poses\.csv:2: image name 'east 00\.png' is empty or has whitespace"):
+        sf.main(image_dir, poses, tmp_path / "out")

@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
-from ..io.pairs import write_pairs
+from ..io.pairs import unwritable_names, write_pairs
 from .prepare import crop_and_resize, longest_side_size, write_config, write_image
 from .pseudo_overlap import camera_centres, overlap_scores, pixel_grid, select_pairs, world_rays
 
@@ -81,7 +81,7 @@ def read_poses_csv(path):
             if not np.all(np.isfinite(values)) or abs(values[0]) > 90 or values[5] <= 0 or values[6] <= 0:
                 raise ValueError(f"{path}:{line_number}: invalid values {values} (latitude within +-90, fx, fy > 0).")
             name = (row["name"] or "").strip()
-            if not name or any(c.isspace() for c in name):
+            if unwritable_names([name]):
                 raise ValueError(f"{path}:{line_number}: image name {name!r} is empty or has whitespace "
                                  f"(hloc pairs files cannot hold it).")
             names.append(name)

@@ -29,13 +29,19 @@ def parse_retrieval(path):
     return retrieval
 
 
+def unwritable_names(names):
+    """The names a pairs file cannot hold: empty ones, and those with whitespace, its separator."""
+    return [name for name in names if not name or any(c.isspace() for c in name)]
+
+
 def write_pairs(path, pairs):
     """Write (name0, name1) pairs, one per line with a single trailing newline (what all hloc readers accept)."""
     lines = []
     for name0, name1 in pairs:
-        for name in (name0, name1):
-            if not name or any(c.isspace() for c in name):
-                raise ValueError(f"Image name {name!r} in pair ({name0!r}, {name1!r}) is empty or has whitespace.")
+        unwritable = unwritable_names((name0, name1))
+        if unwritable:
+            raise ValueError(f"Image name {unwritable[0]!r} in pair ({name0!r}, {name1!r}) is empty or has "
+                             "whitespace.")
         lines.append(f"{name0} {name1}")
     with atomic_write(path) as tmp:
         tmp.write_text("".join(line + "\n" for line in lines))

@@ -44,7 +44,7 @@ from ..data.depth import relative_transform
 from ..geometry import epipolar_errors, fundamental_from_pose
 from ..io import atomic_write, exclusive
 from ..io.colmap import posed_images, read_model
-from ..io.pairs import parse_pairs, unique_unordered, write_pairs
+from ..io.pairs import parse_pairs, unique_unordered, unwritable_names, write_pairs
 from ..io.supervision import read_supervision, write_supervision
 from ..matching import match_image_pair, read_image
 from ..models import get_conf, is_sparse_trainable, load_model
@@ -86,7 +86,7 @@ RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers
 def list_collection(image_dir):
     """Sorted image names and their median long side (px)."""
     names = extract_global.list_images(image_dir)
-    spaced = [name for name in names if any(c.isspace() for c in name)]
+    spaced = unwritable_names(names)
     if spaced:  # found now, not when the first pairs file is written after the retrieval
         raise ValueError(f"{image_dir}: {len(spaced)} image names hold whitespace, which hloc's pairs files use "
                          f"between names: {spaced[:5]}. Rename them.")
