@@ -1,13 +1,14 @@
 """``adapt`` as a user runs it, on a folder of unposed images of the demo's new domain, with its wall time.
 
     python benchmarks/bench_adapt.py [--split test|val] [--num-images 40] [--seed 11] [--eval-pairs 30] [--scale 2]
-                                     [--output outputs/bench_adapt] [--base CONF] [--teacher CONF] [--steps N]
-                                     [--lr LR] [--batchnorm frozen|train] [--long-side PX] [--rounds R]
+                                     [--domain synth_drone] [--output outputs/bench_adapt] [--base CONF]
+                                     [--teacher CONF] [--steps N] [--lr LR] [--batchnorm frozen|train]
+                                     [--long-side PX] [--rounds R]
 
-The demo's hall (``synth_drone``, rendered for --seed at --scale times the demo's 320x240, by default 640x480 as
-photographs are nearer the matcher's 960 px run size than the demo's renders; or reused from an earlier render
-in --output) gives a trajectory of images: the first --num-images of the --split trajectory are copied into a plain folder
-(no poses, no depth) and adapted with ``scenes-hloc adapt``'s defaults; the collection's poses serve only the
+The demo's hall (``synth_drone``, or another domain config of ``configs/`` with --domain), rendered for --seed at
+--scale times the demo's 320x240, by default 640x480 as photographs are nearer the matcher's 960 px run size than
+the demo's renders (or reused from an earlier render in --output), gives a trajectory of images: the first
+--num-images of the --split trajectory are copied into a plain folder (no poses, no depth) and adapted with ``scenes-hloc adapt``'s defaults; the collection's poses serve only the
 report's relative-pose benchmark on the first --eval-pairs pairs among those images. Choose settings with
 ``--split val`` (the validation trajectory), report with ``--split test``.
 """
@@ -27,6 +28,8 @@ def main():
     parser.add_argument("--seed", type=int, default=demo.conf["seed"])
     parser.add_argument("--eval-pairs", type=int, default=30)
     parser.add_argument("--scale", type=int, default=2, help="render size: this times the demo's 320x240")
+    parser.add_argument("--domain", default="synth_drone", help="the rendered domain's config in configs/ "
+                        "(synth_drone_bare: the hall nearly textureless, where the base matches little)")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_adapt"))
     parser.add_argument("--base", help=f"matcher conf to adapt (default: adapt's, {adapt.confs['default']['base']['conf']})")
     parser.add_argument("--teacher", help="teacher conf (default: the base)")
@@ -40,8 +43,9 @@ def main():
     width, height = demo.conf["image_size"]
     settings = {**demo.conf, "seed": args.seed, "image_size": [width * args.scale, height * args.scale],
                 "focal": demo.conf["focal"] * args.scale}
-    drone = demo.render("synth_drone", args.output / f"drone_seed-{args.seed}_x{args.scale}", settings,
-                        test_fraction=settings["test_fraction"], val_fraction=settings["val_fraction"])
+    render_folder = args.output / f"{args.domain.removeprefix('synth_')}_seed-{args.seed}_x{args.scale}"
+    drone = demo.render(args.domain, render_folder, settings, test_fraction=settings["test_fraction"],
+                        val_fraction=settings["val_fraction"])
     pairs = parse_pairs(drone / f"pairs-{args.split}.txt")
     names = sorted({name for pair in pairs for name in pair})[:args.num_images]
     folder = args.output / f"images_{args.split}_seed-{args.seed}_x{args.scale}_{len(names)}"
