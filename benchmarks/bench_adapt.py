@@ -8,9 +8,10 @@
 The demo's hall (``synth_drone``, or another domain config of ``configs/`` with --domain), rendered for --seed at
 --scale times the demo's 320x240, by default 640x480 as photographs are nearer the matcher's 960 px run size than
 the demo's renders (or reused from an earlier render in --output), gives a trajectory of images: the first
---num-images of the --split trajectory are copied into a plain folder (no poses, no depth) and adapted with ``scenes-hloc adapt``'s defaults; the collection's poses serve only the
-report's relative-pose benchmark on the first --eval-pairs pairs among those images. Choose settings with
-``--split val`` (the validation trajectory), report with ``--split test``.
+--num-images of the --split trajectory are copied into a plain folder (no poses, no depth) and adapted with
+``scenes-hloc adapt``'s defaults; the collection's poses serve only the report's relative-pose benchmark on the
+first --eval-pairs pairs among those images. Choose settings with ``--split val`` (the validation trajectory),
+report with ``--split test``.
 """
 import argparse
 import shutil

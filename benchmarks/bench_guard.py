@@ -4,12 +4,12 @@
                                      [--max-pairs N] [--output outputs/bench_guard]
 
 RUN is an ``adapt`` output folder of images that the COLMAP model SPARSE poses (the folders of
-``benchmarks/bench_adapt.py --split val``, with its ``drone_seed-S_x2/sparse``). The guard scores a candidate's
-matches against a reference F (``evaluate.agreement_row``, inliers within ``guard.threshold`` px) over the first
-``guard.max_pairs`` held-out pairs that the reference supervises (``--max-pairs``: another number, 0 all of
-them), and keeps a fine-tuned checkpoint only where it beats the base. Each RUN's base, its last checkpoint
-(``runs/adapted/last.pt``) and its BatchNorm-only control match every held-out pair once; those matches are scored
-against the F of every reference:
+``benchmarks/bench_adapt.py --split val``, with its ``drone_seed-S_x2/sparse``, or ``drone_bare_seed-S_x2/sparse``
+with ``--domain synth_drone_bare``). The guard scores a candidate's matches against a reference F
+(``evaluate.agreement_row``, inliers within ``guard.threshold`` px) over the first ``guard.max_pairs`` held-out
+pairs that the reference supervises (``--max-pairs``: another number, 0 all of them), and keeps a fine-tuned
+checkpoint only where it beats the base. Each RUN's base, its last checkpoint (``runs/adapted/last.pt``) and its
+BatchNorm-only control match every held-out pair once; those matches are scored against the F of every reference:
 
 - ``teacher``: the run's own held-out F (``supervision-holdout.h5``: RANSAC on the teacher's matches, the base
   itself by default, so the base agrees with them from the start);
@@ -22,7 +22,9 @@ Three scores (``guard.score``) are compared: ``inliers`` (the guard's first scor
 The verdict is the relative-pose AUC@10 of the candidates over all held-out pairs against SPARSE's poses
 (``evaluate.evaluate_matches``, as ``scenes-hloc evaluate``). A decision (the last checkpoint, the guard's own choice
 ``best.pt`` where it is neither the base nor the last, or the BatchNorm-only control ``runs/bn_only/model.pt`` of
-``--bn-only``, against the base) is right where the score keeps the candidate with the higher AUC@10. Matches are cached, and per-run JSON written, in --output.
+``--bn-only``, against the base) is right where the score keeps the candidate with the higher AUC@10. Matches and
+reference F are cached, and per-run JSON written, in --output under the run folder's name; a run of the same name
+from another place (the bare hall's folders are named as the hall's) is refused there.
 """
 import argparse
 import json
@@ -40,6 +42,18 @@ from scenes_hloc.pipelines import adapt
 from scenes_hloc.training import bootstrap
 
 SCORES = ("inliers", "median_error_px", "fit_uncertainty_px")  # the guard's candidate scores
+
+
+def claim_cache(output, run):
+    """Record which run folder the caches named ``run.name`` in ``output`` belong to; refuse another of that name."""
+    record = output / f"{run.name}_run.txt"
+    source = str(run.resolve())
+    if not record.exists():
+        with atomic_write(record) as tmp:
+            tmp.write_text(source)
+    elif record.read_text() != source:
+        raise ValueError(f"{output} holds the cached matches and F of {record.read_text()}, not of {source}, which "
+                         "has the same folder name; give another --output.")
 
 
 def held_out_matches(conf, weights, image_dir, pairs, cache):
@@ -87,6 +101,7 @@ def main():
                  "| keeps | right |", "|---|---|---|---|---|---|---|---|"]
     tally = {}  # (challenger kind, reference, score) -> [whether each decision kept the one of the higher AUC@10]
     for run in args.runs:
+        claim_cache(args.output, run)
         recorded = json.loads((run / "adapt-config.json").read_text())
         conf, image_dir = recorded["conf"], recorded["inputs"]["images"]
         _, long_side = adapt.list_collection(image_dir)
