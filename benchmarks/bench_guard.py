@@ -137,6 +137,10 @@ def main():
             summaries = {row: evaluate.summarize_agreement(rows[row]) for row in candidates}
             result["references"][reference] = {"supervised": len(supervised), "scored": scored,
                                                "summaries": summaries, "rows": rows}
+            if not scored:  # a peer can give no F at all on a textureless collection
+                decisions.append(f"| {run.name} | – | {reference} (0 of {len(pairs)}: supervises none) "
+                                 "| – | – | – | – | – |")
+                continue
             for challenger in (row for row in ("last", "best", "bn_only") if row in candidates):
                 gap = pose[challenger]["auc@10"] - pose["base"]["auc@10"]
                 right = challenger if gap > 0 else "base"
