@@ -3,7 +3,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
+from scenes_hloc.config import resolve_bases
 
 
 
@@ -47,7 +47,7 @@ def small_config(name, scale=4, num_images=16, **overrides):
     Longer steps keep the pairs' overlaps spanning the range with so few images; the overlap grid
     shrinks with the images, to keep the 640x480 default's number of samples.
     """
-    conf = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+    conf = resolve_bases(CONFIGS / f"{name}.yaml")
     width, height = conf["image_size"]
     conf.update(image_size=[width // scale, height // scale], focal=conf["focal"] / scale, num_images=num_images,
                 test_fraction=0.5, overlap_grid_step=max(1, 8 // scale))

@@ -193,6 +193,12 @@ def test_drone_motion_blur_softens_the_same_views(drone, tmp_path):
     assert blurred_sharpness.mean() < 0.9 * still_sharpness.mean()
 
 
+def test_bare_hall_keeps_little_fine_detail(drone, tmp_path):
+    bare = synthetic.main(small_config("synth_drone_bare"), tmp_path / "bare")
+    # 0.71 at this 160x120 size (0.61 at 320x240): the box edges stay, the photo detail goes
+    assert image_statistics(bare)[1].mean() < 0.8 * image_statistics(drone)[1].mean()
+
+
 def test_domains_use_disjoint_photo_sets():
     photos = [set(synthetic.load_config(CONFIGS / f"{name}.yaml")["scene"]["photos"])
               for name in ("synth_indoor", "synth_drone")]
