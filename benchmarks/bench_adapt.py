@@ -44,10 +44,10 @@ def main():
     width, height = demo.conf["image_size"]
     settings = {**demo.conf, "seed": args.seed, "image_size": [width * args.scale, height * args.scale],
                 "focal": demo.conf["focal"] * args.scale}
-    render_folder = args.output / f"{args.domain.removeprefix('synth_')}_seed-{args.seed}_x{args.scale}"
-    drone = demo.render(args.domain, render_folder, settings, test_fraction=settings["test_fraction"],
-                        val_fraction=settings["val_fraction"])
-    pairs = parse_pairs(drone / f"pairs-{args.split}.txt")
+    rendered = demo.render(args.domain,
+                           args.output / f"{args.domain.removeprefix('synth_')}_seed-{args.seed}_x{args.scale}",
+                           settings, test_fraction=settings["test_fraction"], val_fraction=settings["val_fraction"])
+    pairs = parse_pairs(rendered / f"pairs-{args.split}.txt")
     names = sorted({name for pair in pairs for name in pair})[:args.num_images]
     folder = args.output / f"images_{args.split}_seed-{args.seed}_x{args.scale}_{len(names)}"
     if not folder.exists():
@@ -55,7 +55,7 @@ def main():
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
         for name in names:
-            shutil.copy(drone / "images" / name, staging / name)
+            shutil.copy(rendered / "images" / name, staging / name)
         staging.rename(folder)
     chosen = set(names)
     eval_pairs = write_pairs(args.output / f"eval-pairs_{args.split}_seed-{args.seed}_x{args.scale}.txt",
@@ -73,7 +73,7 @@ def main():
                      if v is not None) or "defaults"
     start = time.perf_counter()
     result = adapt.main(overrides, folder, args.output / f"adapt_{args.split}_seed-{args.seed}_x{args.scale}_{label}",
-                        eval_model=drone / "sparse", eval_pairs=eval_pairs)
+                        eval_model=rendered / "sparse", eval_pairs=eval_pairs)
     print(f"{len(names)} images of the {args.split} trajectory (seed {args.seed}, {settings['image_size']}), "
           f"{len(parse_pairs(eval_pairs))} "
           f"posed pairs for the benchmark; {overrides}; selected: {result['selected']} (step {result['best_step']}); "

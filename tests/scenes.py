@@ -3,8 +3,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scenes_hloc.config import resolve_bases
 
+from scenes_hloc.config import resolve_bases
 
 
 def random_pose(rng, max_angle=15.0, baseline=1.0):
