@@ -97,6 +97,23 @@ def test_the_trainer_renders_a_missing_photo_plane_collection(tmp_path):
     assert len(list((root / "images").iterdir())) == 2 * len(photo_planes.SKIMAGE_PHOTOS)
 
 
+def test_the_trainer_refuses_a_collection_on_disk_rendered_with_other_settings(planes):
+    # the README's photo stage once listed prepare-photo-planes with its defaults before a finetune whose config
+    # renders the planes at other settings: the finetune then trained on the wrong planes without a word
+    from scenes_hloc.config import ConfigError
+    from scenes_hloc.training import trainer
+
+    def conf(views):
+        return trainer.load_config({"data": {"train": [{"collection": str(planes), "supervision": "depth", "render": {
+            "config": "photo_planes", "overrides": {"source": "skimage", "views_per_photo": views}}}]}})
+    written = (planes / "sparse" / "images.bin").stat().st_mtime_ns
+    trainer.render_missing_collections(conf(3))
+    assert (planes / "sparse" / "images.bin").stat().st_mtime_ns == written
+    with pytest.raises(ConfigError, match=r"collection\.json was made with another configuration "
+                                          r"\(conf\.views_per_photo: 3 -> 12\)"):
+        trainer.render_missing_collections(conf(12))
+
+
 def test_a_finished_collection_is_reused_and_other_settings_are_refused(planes):
     from scenes_hloc.config import ConfigError
 

@@ -68,6 +68,15 @@ def test_same_seed_same_bytes_other_seed_differs(indoor, tmp_path):
     assert (indoor / "images" / "000000.png").read_bytes() != (other / "images" / "000000.png").read_bytes()
 
 
+def test_a_finished_render_is_reused_and_another_configuration_refused(indoor):
+    written = (indoor / "sparse" / "images.bin").stat().st_mtime_ns
+    assert synthetic.main(small_config("synth_indoor", **CLEAN_SENSOR), indoor) == indoor
+    assert (indoor / "sparse" / "images.bin").stat().st_mtime_ns == written
+    with pytest.raises(synthetic.ConfigError, match=r"config\.yaml was made with another configuration "
+                                                    r"\(num_images: \d+ -> 4; seed: \d+ -> 1\)"):
+        synthetic.main(small_config("synth_indoor", **CLEAN_SENSOR), indoor, num_images=4, seed=1)
+
+
 def test_supersampling_keeps_depth_and_registration(tmp_path):
     plain = synthetic.main(small_config("synth_indoor", **CLEAN_SENSOR), tmp_path / "plain", num_images=4)
     fine = synthetic.main(dict(small_config("synth_indoor", **CLEAN_SENSOR), supersample=2), tmp_path / "fine",

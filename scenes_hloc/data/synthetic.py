@@ -9,7 +9,9 @@
   world-to-camera poses used for rendering (no 3D points);
 - ``pairs-train.txt`` / ``pairs-test.txt`` (and ``pairs-val.txt`` with ``val_fraction``) hloc pairs whose
   true overlap lies in ``overlap_range``;
-- ``config.yaml`` the resolved configuration, for provenance.
+- ``config.yaml`` the resolved configuration, for provenance. It is written last: a folder with it is complete,
+  and is returned as it is when asked for again with the same configuration; another one is refused, naming
+  the changed keys.
 
 Overlap of a pair = min over both directions of the share of pixels (on a grid every
 ``overlap_grid_step`` px) that are visible, unoccluded, in the other image, from depth and poses.
@@ -33,7 +35,7 @@ import yaml
 from tqdm import tqdm
 
 from .. import logger
-from ..config import ConfigError
+from ..config import ConfigError, check_unchanged
 from ..config import load as load_merged
 from ..geometry import warp_points_with_depth
 from ..io import atomic_write
@@ -255,6 +257,10 @@ def main(config, output_dir, num_images=None, seed=None):
         conf["seed"] = int(seed)
     _check(conf, "command line")
     output_dir = Path(output_dir)
+    record = output_dir / "config.yaml"
+    if record.exists():
+        check_unchanged(yaml.safe_load(record.read_text()), conf, record, defaults=DEFAULTS)
+        return output_dir
     width, height = conf["image_size"]
     K = intrinsics(conf)
 

@@ -98,7 +98,7 @@ def render(name, output, settings, **overrides):
     domain = resolve_bases(CONFIGS / f"{name}.yaml")
     deep_update(domain, {"seed": settings["seed"], "image_size": settings["image_size"], "focal": settings["focal"],
                          "num_images": settings["num_images"], "overlap_grid_step": 4, **overrides})
-    return synthetic.main(domain, output) if not (output / "sparse").exists() else output
+    return synthetic.main(domain, output)
 
 
 def render_new_domain(output, settings):

@@ -231,12 +231,14 @@ def check_evaluation(spec, keep_best, source):
 
 def render_missing_collections(conf):
     """Render every collection the config names but the disk lacks (main rank only): a synthetic room (``config``:
-    its YAML) or photo planes (``config: photo_planes``, ``overrides``: its settings and ``source``)."""
+    its YAML) or photo planes (``config: photo_planes``, ``overrides``: its settings and ``source``). A collection
+    on disk is reused when it was rendered with these settings and refused, naming the changed keys, when not:
+    the renderers record them."""
     from ..data import photo_planes, synthetic
     specs = conf["data"]["train"] + ([conf["data"]["eval"]] if conf["data"]["eval"] else [])
     for spec in specs:
         root = Path(spec["collection"])
-        if spec["render"] is None or (root / "sparse").exists():
+        if spec["render"] is None:
             continue
         render = config_io.merge({"config": None, "overrides": {}}, spec["render"], "data render spec",
                                  open_keys=("overrides",))
