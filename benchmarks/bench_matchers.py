@@ -15,6 +15,9 @@ import json
 import statistics
 import time
 
+import cv2
+import numpy as np
+import pycolmap
 import torch
 
 from scenes_hloc import evaluate
@@ -62,14 +65,21 @@ def run(name, images, model, pairs, weights, device, epi_threshold=5e-4):
     return results, timer.per_pair()
 
 
+def install_versions():
+    """The versions of the libraries a score depends on besides the weights: the same weights scored on two installs
+    have read 1-2 AUC@10 apart (README, "The coarse confidence threshold at test time")."""
+    return {"torch": torch.__version__, "opencv": cv2.__version__, "numpy": np.__version__,
+            "pycolmap": pycolmap.__version__}
+
+
 def cached_summary(cache, weights, measure):
-    """The summary JSON in ``cache`` when it was measured with ``weights``, else ``measure()``'s, stored there with
-    them (scores of other weights are measured again)."""
+    """The summary JSON in ``cache`` when it was measured with ``weights`` on this install (``install_versions``),
+    else ``measure()``'s, stored there with both (so one table never mixes scores of two installs)."""
     if cache.exists():
         cached = json.loads(cache.read_text())
-        if cached["weights"] == weights:
+        if cached["weights"] == weights and cached.get("versions") == install_versions():
             return cached
-    summary = {**measure(), "weights": weights}
+    summary = {**measure(), "weights": weights, "versions": install_versions()}
     cache.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(cache) as tmp:
         tmp.write_text(json.dumps(summary, indent=2))

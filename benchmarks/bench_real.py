@@ -13,8 +13,8 @@ ViSP-images), given as ``--visp-data``: a domain none of the package's models sa
 collections: no training and no choice of a setting uses them.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
-``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights``. Prints one table and writes
-``results.md``, ``results.json`` and ``results.png`` (AUC@10).
+``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights`` on the same install
+(library versions). Prints one table and writes ``results.md``, ``results.json`` and ``results.png`` (AUC@10).
 """
 import argparse
 import json
