@@ -54,7 +54,7 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
         assert [subset["n_pairs"] for subset in row["pose"]["subsets"].values()] == [2, 1]
     # the guard scored the base (step 0) and every step; the run's best is what adapted.json points at
     records = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
-    scored = {r["step"]: r["median_error_px"] for r in records if r["kind"] == "eval"}
+    scored = {r["step"]: r["fit_uncertainty_px"] for r in records if r["kind"] == "eval"}
     assert list(scored) == [0, 1, 2] and saved["best_step"] == min(scored, key=scored.get)  # lower is better
     assert (saved["selected"] == "base") == (saved["best_step"] == 0)
     # the second round's F came from the student at step 1, and the report says so
@@ -88,7 +88,7 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     # a folder from before guard.score was scored by inliers: the new default is a change, refused
     del older["conf"]["guard"]["score"]
     recorded.write_text(json.dumps(older))
-    with pytest.raises(ConfigError, match=r"guard\.score: '<absent>' -> 'median_error_px'"):
+    with pytest.raises(ConfigError, match=r"guard\.score: '<absent>' -> 'fit_uncertainty_px'"):
         adapt.main(iterative, images, output, **posed)
 
 

@@ -9,8 +9,8 @@
    (weak supervision). Held-out pairs get F the same way: the reference of the guard.
 3. fine-tuning: the SCENES losses from the base (``train.loss: distill``: the original correspondence losses on
    the teacher's RANSAC inliers instead, a distillation of the teacher: beyond the paper); the student is scored
-   on the held-out pairs against their F (``guard.score``, by default the median epipolar error of its matches,
-   the median over the pairs) at the start and every ``eval_every`` steps, and the best checkpoint is kept, the
+   on the held-out pairs against their F (``guard.score``, by default the F-fit uncertainty: per pair the median
+   epipolar error over the root of the inlier count) at the start and every ``eval_every`` steps, and the best checkpoint is kept, the
    base included: when no checkpoint beats the base, the output is the base and says so.
 4. the control: the same steps with BatchNorm statistics re-estimated and no weight update (``--bn-only``
    makes that the output: a cheap adaptation in its own right, kept only where it beats the base too).
@@ -72,9 +72,9 @@ confs = {
                   "batchnorm": "frozen", "eval_every": 100, "seed": 0,
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
-        # median epipolar error of the candidate's matches (chosen on two validation domains over the fit
-        # uncertainty, whose wrong choices kept students below the base where the median error's kept the base)
-        "guard": {"threshold": 2.0, "max_pairs": 8, "score": "median_error_px"},
+        # candidate's F-fit uncertainty (median error over the root of the inliers: counts and precision on one
+        # scale), kept over the median error by the rule counted on six runs of two validation domains (README)
+        "guard": {"threshold": 2.0, "max_pairs": 8, "score": "fit_uncertainty_px"},
         "bn_only": False,
     },
 }
