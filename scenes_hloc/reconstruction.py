@@ -40,7 +40,8 @@ def run_reconstruction(sfm_dir, database_path, image_dir, options=None):
     models_path = Path(sfm_dir) / "models"
     models_path.mkdir(exist_ok=True, parents=True)
     logger.info("Running 3D reconstruction...")
-    options = {"num_threads": min(multiprocessing.cpu_count(), 16), **(options or {})}
+    # seeded as the verification (triangulation.VERIFY_OPTIONS): the same matches give the same model
+    options = {"num_threads": min(multiprocessing.cpu_count(), 16), "random_seed": 0, **(options or {})}
     reconstructions = pycolmap.incremental_mapping(database_path, image_dir, models_path, options=options)
     if not reconstructions:
         logger.error("Could not reconstruct any model!")

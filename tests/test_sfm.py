@@ -64,6 +64,13 @@ def test_reconstruction_registers_all_images(matched):
                                 mapper_options={"min_model_size": 3})
     assert model is not None and model.num_reg_images() == 6
     assert (m["work"] / "rec" / "images.bin").exists()
+    # seeded: the same matches give the same model (COLMAP's default seed is drawn anew per run)
+    again = reconstruction.main(m["work"] / "rec_again", m["images"], m["pairs"], m["features"], m["matches"],
+                                camera_mode=pycolmap.CameraMode.SINGLE, image_list=m["db"],
+                                image_options={"camera_model": "PINHOLE", "camera_params": params},
+                                mapper_options={"min_model_size": 3})
+    poses = [{image.name: image.cam_from_world().matrix() for image in rec.images.values()} for rec in (model, again)]
+    assert poses[0].keys() == poses[1].keys() and all(np.array_equal(poses[0][n], poses[1][n]) for n in poses[0])
 
 
 def test_localisation_results_file(matched):
