@@ -80,11 +80,11 @@ def main():
         if not sep or not Path(weights).is_file():
             raise SystemExit(f"--models takes NAME=WEIGHTS with an existing checkpoint file; got '{item}'")
         models[name] = weights
-    conf = get_conf(args.conf, match_threshold=args.match_threshold)
     scores = args.output / "scores"
     if args.match_threshold is not None:
         check_number(args.match_threshold, "--match-threshold", "bench_pretraining", above=0, maximum=1)
         scores = scores / f"threshold-{args.match_threshold:g}"
+    conf = get_conf(args.conf, match_threshold=args.match_threshold)
     table = {name: {s: score(conf, weights, SETS[s], scores / f"{name}-{s}.json")
                     for s in args.sets} for name, weights in models.items()}
 

@@ -10,8 +10,8 @@
 3. fine-tuning: the SCENES losses from the base (``train.loss: distill``: the original correspondence losses on
    the teacher's RANSAC inliers instead, a distillation of the teacher: beyond the paper); the student is scored
    on the held-out pairs against their F (``guard.score``, by default the F-fit uncertainty: per pair the median
-   epipolar error over the root of the inlier count) at the start and every ``eval_every`` steps, and the best checkpoint is kept, the
-   base included: when no checkpoint beats the base, the output is the base and says so.
+   epipolar error over the root of the inlier count) at the start and every ``eval_every`` steps, and the best
+   checkpoint is kept, the base included: when no checkpoint beats the base, the output is the base and says so.
 4. the control: the same steps with BatchNorm statistics re-estimated and no weight update (``--bn-only``
    makes that the output: a cheap adaptation in its own right, kept only where it beats the base too).
 5. ``OUTPUT/model.pt``, ``OUTPUT/adapted.json`` (``{"conf", "weights", ...}``: ``scenes-hloc evaluate --conf
