@@ -15,6 +15,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
+from .config import deep_update
 from .io import atomic_write
 from .io.h5 import read_keypoints, read_matches
 from .io.pairs import parse_retrieval
@@ -82,9 +83,11 @@ class QueryLocalizer:
         points3D = np.array([self.reconstruction.points3D[j].xyz for j in points3D_ids], dtype=np.float64)
         if len(points2D) == 0:
             return None
+        # seeded as SfM (triangulation.VERIFY_OPTIONS): COLMAP's default seed is drawn anew per call
+        estimation = deep_update({"ransac": {"random_seed": 0}}, self.config.get("estimation", {}))
         return pycolmap.estimate_and_refine_absolute_pose(
             points2D, points3D.reshape(-1, 3), query_camera,
-            estimation_options=self.config.get("estimation", {}), refinement_options=self.config.get("refinement", {}))
+            estimation_options=estimation, refinement_options=self.config.get("refinement", {}))
 
 
 def pose_from_cluster(localizer, qname, query_camera, db_ids, features_path, matches_path):

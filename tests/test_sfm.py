@@ -64,12 +64,13 @@ def test_reconstruction_registers_all_images(matched):
                                 mapper_options={"min_model_size": 3})
     assert model is not None and model.num_reg_images() == 6
     assert (m["work"] / "rec" / "images.bin").exists()
-    # seeded: the same matches give the same model (COLMAP's default seed is drawn anew per run)
-    again = reconstruction.main(m["work"] / "rec_again", m["images"], m["pairs"], m["features"], m["matches"],
-                                camera_mode=pycolmap.CameraMode.SINGLE, image_list=m["db"],
-                                image_options={"camera_model": "PINHOLE", "camera_params": params},
-                                mapper_options={"min_model_size": 3})
-    poses = [{image.name: image.cam_from_world().matrix() for image in rec.images.values()} for rec in (model, again)]
+    # seeded and on one thread, the same matches give the same model (COLMAP's default seed is drawn anew per run;
+    # several threads still let the bundle adjustment's timing change it)
+    once, again = (reconstruction.main(m["work"] / f"rec_{run}", m["images"], m["pairs"], m["features"], m["matches"],
+                                       camera_mode=pycolmap.CameraMode.SINGLE, image_list=m["db"],
+                                       image_options={"camera_model": "PINHOLE", "camera_params": params},
+                                       mapper_options={"min_model_size": 3, "num_threads": 1}) for run in (0, 1))
+    poses = [{image.name: image.cam_from_world().matrix() for image in rec.images.values()} for rec in (once, again)]
     assert poses[0].keys() == poses[1].keys() and all(np.array_equal(poses[0][n], poses[1][n]) for n in poses[0])
 
 
@@ -95,3 +96,7 @@ def test_localisation_results_file(matched):
     inliers = (m["work"] / "results.txt_inliers.txt").read_text().split("\n")[0].split()
     assert inliers[0] == m["queries"][0] and int(inliers[1]) > 15
     assert (m["work"] / "results.txt_logs.pkl").exists()
+    # seeded: the same matches localise the queries to the same poses
+    localize_sfm.main(model, m["work"] / "queries_*.txt", m["loc_pairs"], m["features"], m["matches"],
+                      m["work"] / "results_again.txt")
+    assert (m["work"] / "results_again.txt").read_text() == results.read_text()

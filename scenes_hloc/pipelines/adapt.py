@@ -216,8 +216,9 @@ def sfm_summary(output, image_dir, pairs, names, matcher_conf, weights, device=N
     dense["preprocessing"].update(resize_max=registry["preprocessing"]["resize_max"],
                                   grayscale=registry["preprocessing"]["grayscale"])
     features, matches = match_dense.main(dense, pairs, image_dir, export_dir=output, device=device)
+    # one thread: a few images, and the report's rows then repeat (several threads can change the model)
     model = reconstruction.main(output, image_dir, pairs, features, matches, image_list=names,
-                                camera_mode=reconstruction.pycolmap.CameraMode.AUTO)
+                                camera_mode=reconstruction.pycolmap.CameraMode.AUTO, mapper_options={"num_threads": 1})
     if model is None:
         return {"images": len(names), "registered": 0, "points": 0, "track_length": None, "reprojection_error_px": None}
     return {"images": len(names), "registered": model.num_reg_images(), "points": model.num_points3D(),
