@@ -19,6 +19,7 @@ from .config import deep_update
 from .io import atomic_write
 from .io.h5 import read_keypoints, read_matches
 from .io.pairs import parse_retrieval
+from .triangulation import COLMAP_SEED
 
 
 def parse_image_list(path, with_intrinsics=False):
@@ -77,17 +78,16 @@ class QueryLocalizer:
     def __init__(self, reconstruction, config=None):
         self.reconstruction = reconstruction
         self.config = config or {}
+        self.estimation = deep_update({"ransac": {"random_seed": COLMAP_SEED}}, self.config.get("estimation", {}))
 
     def localize(self, points2D_all, points2D_idxs, points3D_ids, query_camera):
         points2D = np.asarray(points2D_all[points2D_idxs], dtype=np.float64).reshape(-1, 2)
         points3D = np.array([self.reconstruction.points3D[j].xyz for j in points3D_ids], dtype=np.float64)
         if len(points2D) == 0:
             return None
-        # seeded as SfM (triangulation.VERIFY_OPTIONS): COLMAP's default seed is drawn anew per call
-        estimation = deep_update({"ransac": {"random_seed": 0}}, self.config.get("estimation", {}))
         return pycolmap.estimate_and_refine_absolute_pose(
             points2D, points3D.reshape(-1, 3), query_camera,
-            estimation_options=estimation, refinement_options=self.config.get("refinement", {}))
+            estimation_options=self.estimation, refinement_options=self.config.get("refinement", {}))
 
 
 def pose_from_cluster(localizer, qname, query_camera, db_ids, features_path, matches_path):

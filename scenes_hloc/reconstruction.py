@@ -7,7 +7,7 @@ from pathlib import Path
 import pycolmap
 
 from . import logger
-from .triangulation import estimation_and_geometric_verification, import_features, import_matches
+from .triangulation import COLMAP_SEED, estimation_and_geometric_verification, import_features, import_matches
 
 MODEL_FILES = ("images.bin", "cameras.bin", "points3D.bin", "frames.bin", "rigs.bin")
 
@@ -40,8 +40,7 @@ def run_reconstruction(sfm_dir, database_path, image_dir, options=None):
     models_path = Path(sfm_dir) / "models"
     models_path.mkdir(exist_ok=True, parents=True)
     logger.info("Running 3D reconstruction...")
-    # seeded as the verification (triangulation.VERIFY_OPTIONS): the same matches give the same model
-    options = {"num_threads": min(multiprocessing.cpu_count(), 16), "random_seed": 0, **(options or {})}
+    options = {"num_threads": min(multiprocessing.cpu_count(), 16), "random_seed": COLMAP_SEED, **(options or {})}
     reconstructions = pycolmap.incremental_mapping(database_path, image_dir, models_path, options=options)
     if not reconstructions:
         logger.error("Could not reconstruct any model!")

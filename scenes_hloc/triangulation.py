@@ -20,9 +20,11 @@ from .io.pairs import parse_pairs, unique_unordered
 
 CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
 UNCALIBRATED = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
-# hloc's, with a fixed RANSAC seed: COLMAP's default (-1) draws a new one per run, and the same matches then
-# reconstruct differently (seen: 6 of 6 held-out images registered in one run, 3 in the next)
-VERIFY_OPTIONS = {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1, "random_seed": 0}}
+# the seed of every COLMAP RANSAC and mapper run here (verification, mapping, triangulation, localisation): COLMAP's
+# default (-1) draws a new one per run, and the same matches then reconstruct differently (seen: 6 of 6 held-out
+# images registered in one run, 3 in the next)
+COLMAP_SEED = 0
+VERIFY_OPTIONS = {"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1, "random_seed": COLMAP_SEED}}  # hloc's
 
 
 def create_db_from_model(reconstruction, database_path):
@@ -126,7 +128,7 @@ def run_triangulation(model_path, database_path, image_dir, reference_model, map
     model_path.mkdir(parents=True, exist_ok=True)
     logger.info("Running 3D triangulation...")
     return pycolmap.triangulate_points(reference_model, database_path, image_dir, model_path,
-                                       options={"random_seed": 0, **(mapper_options or {})})
+                                       options={"random_seed": COLMAP_SEED, **(mapper_options or {})})
 
 
 def main(sfm_dir, reference_model, image_dir, pairs, features, matches, skip_geometric_verification=False,
