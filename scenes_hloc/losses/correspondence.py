@@ -14,6 +14,7 @@ defaults = {
     "focal_gamma": 2.0,
     "depth_tolerance": 0.2,  # relative depth error of the occlusion test (LoFTR: 20 %)
     "fine_correct_threshold": 1.0,  # window units: fine GT must fall inside the window
+    "coarse_weight": 1.0,  # 0 where the coarse level does not train (e.g. frozen by the trainer's optim.train_only)
     "fine_weight": 1.0,
 }
 
@@ -134,6 +135,10 @@ def coarse_loss(data, conf=None):
     if not positive.any():
         return data["conf_matrix"].sum() * 0
     if conf["coarse_loss"] == "nll":
+        if "log_conf_matrix" not in data:
+            raise ValueError("coarse_loss 'nll' needs coarse features with a gradient, and these have none (a frozen "
+                             "coarse level?); set loss.correspondence.coarse_weight to 0 when the coarse level does "
+                             "not train")
         return -data["log_conf_matrix"][positive].mean()
     p = data["conf_matrix"][positive].clamp(1e-6, 1 - 1e-6)
     if conf["coarse_loss"] == "focal":
@@ -176,8 +181,10 @@ def fine_loss(data, conf=None):
 
 
 def total_loss(data, conf=None):
-    """coarse + fine_weight · fine (LoFTR weights 1, 1); returns (loss, {name: value})."""
+    """coarse_weight · coarse + fine_weight · fine (LoFTR weights 1, 1); returns (loss, {name: value}).
+    A zero coarse weight leaves the coarse term out (reported as 0)."""
     conf = {**defaults, **(conf or {})}
-    coarse = coarse_loss(data, conf)
     fine = fine_loss(data, conf)
-    return coarse + conf["fine_weight"] * fine, {"coarse_gt": coarse.detach(), "fine_gt": fine.detach()}
+    coarse = coarse_loss(data, conf) if conf["coarse_weight"] else fine.new_zeros(())
+    total = conf["coarse_weight"] * coarse + conf["fine_weight"] * fine
+    return total, {"coarse_gt": coarse.detach(), "fine_gt": fine.detach()}

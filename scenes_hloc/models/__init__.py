@@ -75,6 +75,12 @@ confs = {
                   "min_long_side": 960},
         "preprocessing": {"grayscale": True, "resize_max": 960},
     },
+    # scenes_real with a convolutional fine level at 1/2 (variant mini_la_half), so that matches refine on a lattice
+    # twice as fine; trained by configs/pretrain_scenes_half.yaml, not shipped: pass its checkpoint as model.weights
+    "scenes_half": {
+        "model": {"name": "matchformer", "variant": "mini_la_half", "weights": None, "min_long_side": 960},
+        "preprocessing": {"grayscale": True, "resize_max": 960},
+    },
     "scenes_synth_drone": {
         "model": {"name": "matchformer", "variant": "mini_la",
                   "weights": str(PACKAGED_WEIGHTS / "scenes_synth_drone.pt"), "min_long_side": 640},

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import torch
 
+from .. import logger
+
 FORMAT = "scenes_hloc"
 FORMAT_VERSION = 1
 OFFICIAL_PREFIX = "matcher."
@@ -122,20 +124,27 @@ def describe_mismatch(missing, unexpected, misshaped):
     return "\n".join(lines)
 
 
-def load_weights(model, path, arch, variant, candidates=None, ignore=(), optional=()):
+def load_weights(model, path, arch, variant, candidates=None, ignore=(), optional=(), parent=None, new_keys=()):
     """Load ``path`` into ``model`` strictly; return the checkpoint header.
 
     arch, variant: what the caller built (named in errors). candidates: optional
     ``{variant: {key: shape}}`` of sibling variants, used to say which one a mismatching file fits.
     ignore: key substrings that may be missing/unexpected (they keep the model's values);
     optional: key substrings that may be missing (they keep the model's values).
+    parent: the variant that ``variant`` extends, whose package checkpoints it may start from: then the keys
+    with a substring of ``new_keys`` (the added layers) keep their initial values, and every other key loads.
     """
     state, header = read_checkpoint(path)
     if header:
-        if header.get("arch") != arch or header.get("variant") != variant:
+        from_parent = parent is not None and header.get("variant") == parent
+        if header.get("arch") != arch or (header.get("variant") != variant and not from_parent):
             raise CheckpointError(
                 f"Checkpoint {path} is a scenes_hloc checkpoint of {header.get('arch')} {header.get('variant')}, "
                 f"but {arch} {variant} was requested; use the conf of its variant.")
+        if from_parent:
+            optional = tuple(optional) + tuple(new_keys)
+            logger.info("%s holds %s %s weights: %s starts from them, its added layers (%s) initialised",
+                        path, arch, parent, variant, ", ".join(new_keys))
     expected = {k: v.shape for k, v in model.state_dict().items()}
     missing, unexpected, misshaped = state_mismatch(expected, state, ignore, optional)
     if missing or unexpected or misshaped:

@@ -8,6 +8,10 @@ Variants (official checkpoints, from the Google-Drive folder linked in the Match
 | large_la  | outdoor-large-LA.ckpt   | 2    | linear    | 256 ch @1/8, 128 @1/2 |
 | lite_sea  | outdoor-lite-SEA.ckpt   | 4    | SEA       | 192 ch @1/8, 128 @1/4 |
 | large_sea | indoor-large-SEA.ckpt   | 2    | SEA       | 256 ch @1/8, 128 @1/2 |
+
+and the package's own, trained here: ``mini_la`` (lite-LA at widths 64/128/192/256: 128 ch @1/8, 64 @1/4) and
+``mini_la_half``, mini_la with a convolutional fine level at 1/2 (64 ch; ``fine_stem`` in the backbone), which
+starts from a mini_la checkpoint (its ``extends``): the new layers are initialised, everything else is loaded.
 """
 
 import sys
@@ -37,7 +41,12 @@ VARIANTS = {
     # the package's own reduced-width lite-LA, trained here (no official file)
     "mini_la": {"file": None, "stem_stride": 4, "attention": "linear", "num_heads": [8, 8, 8, 8],
                 "sr_ratios": [1, 1, 1, 1], "embed_dims": [64, 128, 192, 256]},
+    "mini_la_half": {"file": None, "stem_stride": 4, "attention": "linear", "num_heads": [8, 8, 8, 8],
+                     "sr_ratios": [1, 1, 1, 1], "embed_dims": [64, 128, 192, 256], "fine_stem": 32,
+                     "extends": "mini_la"},
 }
+# state keys of the layers that a variant adds to the one it extends (initialised when starting from that one)
+EXTENSION_KEYS = ("backbone.layer0",)
 OFFICIAL_EMBED_DIMS = [128, 192, 256, 512]
 # registry confs of the official variants (weights: pass the official file or a fine-tuned checkpoint)
 CONFS = {f"matchformer_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
@@ -55,7 +64,8 @@ def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
     coarse_dim = dims[1] if spec["stem_stride"] == 4 else dims[2]
     return {
         "backbone": {"stem_stride": spec["stem_stride"], "attention": spec["attention"], "embed_dims": dims,
-                     "num_heads": spec["num_heads"], "sr_ratios": spec["sr_ratios"], "tile_tokens": tile_tokens},
+                     "num_heads": spec["num_heads"], "sr_ratios": spec["sr_ratios"], "tile_tokens": tile_tokens,
+                     "fine_stem": spec.get("fine_stem", 0)},
         "coarse": {"thr": thr, "border_rm": border_rm, "dsmax_temperature": 0.1},
         "fine_preprocess": {"d_model_c": coarse_dim, "d_model_f": dims[0], "window_size": 5,
                             "concat_coarse_feat": True},
@@ -69,7 +79,10 @@ def build_network(variant, weights=None, match_threshold=0.2, border_rm=None, co
     config = network_config(variant, match_threshold, border_rm or 0, tile_tokens)
     config["coarse"].update(coarse or {})
     network = MatchFormer(config)
-    header = load_weights(network, weights, ARCH, variant, candidates=variant_shapes()) if weights else None
+    header = None
+    if weights:
+        header = load_weights(network, weights, ARCH, variant, candidates=variant_shapes(),
+                              parent=VARIANTS[variant].get("extends"), new_keys=EXTENSION_KEYS)
     return network, header
 
 
@@ -77,11 +90,11 @@ class MatchFormer(LoFTRFamilyNetwork):
     """The network; state-dict keys equal the official ones without ``matcher.``."""
 
     def __init__(self, config):
-        # the fine level is the stem's resolution (1/4 or 1/2)
-        super().__init__(fine_stride=config["backbone"]["stem_stride"],
-                         window=config["fine_preprocess"]["window_size"])
+        backbone = MatchFormerBackbone(config["backbone"])
+        # the fine level is the stem's resolution (1/4 or 1/2), or 1/2 with a fine stem
+        super().__init__(fine_stride=backbone.fine_stride, window=config["fine_preprocess"]["window_size"])
         self.config = config
-        self.backbone = MatchFormerBackbone(config["backbone"])
+        self.backbone = backbone
         self.coarse_matching = CoarseMatching(config["coarse"])
         self.fine_preprocess = FinePreprocess(config["fine_preprocess"])
         self.fine_matching = FineMatching()

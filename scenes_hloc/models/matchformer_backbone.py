@@ -2,6 +2,9 @@
 
 Returns the FPN level at 1/8 as coarse features and the finest level as fine features:
 lite (stage-1 stride 4) -> (192 ch @1/8, 128 ch @1/4); large (stride 2) -> (256 ch @1/8, 128 ch @1/2).
+With ``fine_stem`` (the package's own extension, not in MatchFormer) a lite backbone gains a fifth FPN level at
+1/2: a two-convolution stem on the image, fused with the 1/4 level, so that matches refine on a lattice twice as
+fine for a fraction of the large layout's cost (whose first attention stage runs at 1/2).
 """
 import torch
 import torch.nn as nn
@@ -18,6 +21,7 @@ default_config = {
     "embed_dims": [128, 192, 256, 512],
     "in_channels": 1,
     "tile_tokens": 4096,         # tokens (whole batch) per row tile; a speed knob only
+    "fine_stem": 0,              # channels of a convolutional stem at 1/2 for the fine level (0: none)
 }
 
 # self (False) / cross (True) attention per block of each stage
@@ -75,11 +79,27 @@ class MatchFormerBackbone(nn.Module):
         self.layer1_outconv2 = fpn_refinement(dims[1], dims[1], dims[0])
         # the FPN level at 1/8: c2 for stride-4 stems (lite), c3 for stride-2 stems (large)
         self.coarse_level = {4: 2, 2: 3}[conf["stem_stride"]]
+        self.fine_stride = conf["stem_stride"]
+        if conf["fine_stem"]:
+            if conf["stem_stride"] != 4:
+                raise ValueError(f"fine_stem adds a 1/2 level to a lite (stride-4) backbone, not to stride "
+                                 f"{conf['stem_stride']}, whose finest level is 1/2 already")
+            stem = conf["fine_stem"]
+            self.layer0 = nn.Sequential(
+                nn.Conv2d(conf["in_channels"], stem, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(stem),
+                nn.LeakyReLU(), conv3x3(stem, stem), nn.BatchNorm2d(stem), nn.LeakyReLU())
+            self.layer0_outconv = conv1x1(stem, dims[0])
+            self.layer0_outconv2 = fpn_refinement(dims[0], dims[0], dims[0])
+            # a residual on the upsampled 1/4 level, zero at the start: an extended network starts from its
+            # parent's fine features (interpolated), not from noise
+            nn.init.zeros_(self.layer0_outconv2[-1].weight)
+            self.fine_stride = 2
 
     def forward(self, x):
         """x: [2N, 1, H, W] (image0s then image1s), H and W multiples of 8.
 
-        Returns (coarse [2N, Cc, H/8, W/8], fine [2N, 128, H/s, W/s]) with s the stem stride.
+        Returns (coarse [2N, Cc, H/8, W/8], fine [2N, Cf, H/s, W/s]) with s = ``fine_stride`` (the stem
+        stride, or 2 with ``fine_stem``) and Cf the first stage's width.
         """
         out1 = self.AttentionBlock1(x)
         out2 = self.AttentionBlock2(out1)
@@ -93,4 +113,9 @@ class MatchFormerBackbone(nn.Module):
         c3 = run_refinement(self.layer3_outconv2, run_pointwise(self.layer3_outconv, out3) + up(c4, out3))
         c2 = run_refinement(self.layer2_outconv2, run_pointwise(self.layer2_outconv, out2) + up(c3, out2))
         c1 = run_refinement(self.layer1_outconv2, run_pointwise(self.layer1_outconv, out1) + up(c2, out1))
-        return (c2 if self.coarse_level == 2 else c3), c1
+        coarse = c2 if self.coarse_level == 2 else c3
+        if not self.config["fine_stem"]:
+            return coarse, c1
+        stem = self.layer0(x)
+        c1_up = up(c1, stem)
+        return coarse, c1_up + run_refinement(self.layer0_outconv2, run_pointwise(self.layer0_outconv, stem) + c1_up)

@@ -73,6 +73,9 @@ defaults = {
         "precision": "bf16",  # 'bf16' autocast (AMX / AVX-512 CPUs, GPUs; fp32 where bf16 is not native) or 'fp32'
         "update": "weights",  # 'weights' (train) or 'batchnorm' (statistics only: no loss, no weight update)
         "batchnorm": "train",  # BatchNorm statistics while training weights: 'train' (re-estimated) or 'frozen'
+        # None: every parameter trains; else the names' prefixes of the parameters that train, e.g. a variant's
+        # added layers (the rest, BatchNorm statistics included, stays as loaded)
+        "train_only": None,
     },
     # keep_best: None, or the evaluation key (e.g. 'auc@10', 'inliers', 'fit_uncertainty_px') whose best checkpoint
     # becomes best.pt (the highest, or for errors and uncertainties the lowest: evaluate.better)
@@ -138,6 +141,10 @@ def check_values(conf, source):
     number(optim["weight_decay"], "optim.weight_decay", minimum=0)
     number(optim["grad_clip"], "optim.grad_clip", above=0)
     number(optim["warmup_start"], "optim.warmup_start", minimum=0, maximum=1)
+    if optim["train_only"] is not None and (not isinstance(optim["train_only"], list) or not optim["train_only"]
+                                            or not all(isinstance(p, str) and p for p in optim["train_only"])):
+        raise config_io.ConfigError(f"{source}: 'optim.train_only' must be null or a list of parameter-name prefixes, "
+                                    f"got {optim['train_only']!r}.")
     if not isinstance(optim["betas"], list) or len(optim["betas"]) != 2:
         raise config_io.ConfigError(f"{source}: 'optim.betas' must be two numbers, got {optim['betas']!r}.")
     for index, beta in enumerate(optim["betas"]):
@@ -616,7 +623,8 @@ def _train(conf, output, resume, rank, world_size, device):
     network.to(device).train()
     if conf["optim"]["batchnorm"] == "frozen" and conf["optim"]["update"] == "weights":
         freeze_batchnorm(network)
-    optimizer = torch.optim.AdamW(network.parameters(), lr=conf["optim"]["lr"], betas=tuple(conf["optim"]["betas"]),
+    trained = restrict_training(network, conf["optim"]["train_only"])
+    optimizer = torch.optim.AdamW(trained, lr=conf["optim"]["lr"], betas=tuple(conf["optim"]["betas"]),
                                   weight_decay=conf["optim"]["weight_decay"])
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(conf))
     last, start = output / "last.pt", 0
@@ -726,6 +734,29 @@ def freeze_batchnorm(network):
     (their affine weights still train)."""
     for module in batchnorm_layers(network):
         module.eval()
+
+
+def restrict_training(network, prefixes):
+    """The parameters that train: all with ``prefixes`` None, else those whose names start with one of them. The
+    others get no gradient, and the BatchNorm layers among them keep their statistics (eval mode), so that the
+    frozen part stays exactly the loaded network."""
+    named = dict(network.named_parameters())
+    if prefixes is None:
+        return list(named.values())
+    unmatched = [prefix for prefix in prefixes if not any(name.startswith(prefix) for name in named)]
+    if unmatched:
+        raise config_io.ConfigError(f"optim.train_only: no parameter name starts with {unmatched}; the network's "
+                                    f"top-level modules are {sorted({name.split('.')[0] for name in named})}.")
+
+    def trains(name):
+        return any(name.startswith(prefix) for prefix in prefixes)
+
+    for name, module in network.named_modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm) and not trains(name + "."):
+            module.eval()
+    for name, parameter in named.items():
+        parameter.requires_grad_(trains(name))
+    return [parameter for name, parameter in named.items() if trains(name)]
 
 
 def parameters_in_sync(network, world_size):
