@@ -1,10 +1,12 @@
 """Sub-pixel accuracy of matchers: distance of their matches from the depth-warped truth.
 
-    python benchmarks/bench_refinement.py --collection outputs/pretrain_scenes_base/data/indoor-val [--pairs 40]
+    python benchmarks/bench_refinement.py --collection outputs/pretrain_scenes_base/data/indoor-val [--pairs 40] \
+        [--models CONF=WEIGHTS ...]
 
 For each pair, keypoints1 of every match are warped into image0 with depth and pose (unoccluded
 ones only) and compared with keypoints0. Rows: the shipped base run at its render size, at twice and
-at three times it (its conf's long side, min_long_side 960), and SIFT. Prints a table of pixel-error
+at three times it (its conf's long side, min_long_side 960), and SIFT; ``--models`` adds registry confs run with
+the given weights (e.g. ``scenes_half=outputs/pretrain_scenes_half/model.pt``). Prints a table of pixel-error
 percentiles.
 """
 import argparse
@@ -39,6 +41,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--collection", type=Path, required=True, help="posed collection with depth/ (synthetic)")
     parser.add_argument("--pairs", type=int, default=40, help="first N pairs of pairs-test.txt")
+    parser.add_argument("--models", nargs="*", default=[], metavar="CONF=WEIGHTS",
+                        help="extra rows: a registry conf with a checkpoint")
     args = parser.parse_args()
     pairs = parse_pairs(args.collection / "pairs-test.txt")[:args.pairs]
     images = posed_images(read_model(args.collection / "sparse"))
@@ -46,6 +50,11 @@ def main():
             "scenes_base at twice it": get_conf("scenes_base", min_long_side=640),
             "scenes_base (its conf, long side 960)": get_conf("scenes_base"),
             "sift": get_conf("sift")}
+    for item in args.models:
+        name, sep, weights = item.partition("=")
+        if not sep or not Path(weights).is_file():
+            raise SystemExit(f"--models takes CONF=WEIGHTS with an existing checkpoint file; got '{item}'")
+        rows[f"{name} ({weights})"] = get_conf(name, weights=weights)
     print(f"| matcher ({len(pairs)} pairs) | matches | median px | 90 % px | < 0.5 px | < 1 px |")
     print("|---|---|---|---|---|---|")
     for row, conf in rows.items():

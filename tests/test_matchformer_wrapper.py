@@ -113,3 +113,35 @@ def test_min_long_side_upscales_and_maps_points_back(lite_la_file, reference):
     for key in ("keypoints0", "keypoints1"):
         np.testing.assert_allclose(upscaled[key].numpy(), (plain[key].numpy() + 0.5) / 2 - 0.5, atol=1e-4)
     np.testing.assert_allclose(upscaled["scores"].numpy(), plain["scores"].numpy(), rtol=1e-5)
+
+
+def test_mini_la_half_starts_from_a_mini_la_checkpoint_and_refines_on_a_half_resolution_lattice(tmp_path):
+    from scenes_hloc.models.matchformer import build_network
+    torch.manual_seed(0)
+    parent, _ = build_network("mini_la")
+    save_checkpoint(tmp_path / "parent.pt", parent, "matchformer", "mini_la")
+    child, _ = build_network("mini_la_half", tmp_path / "parent.pt")
+    assert (parent.fine_stride, parent.fine_reach, child.fine_stride, child.fine_reach) == (4, 8, 2, 4)
+    loaded = child.state_dict()
+    assert all(torch.equal(loaded[k], v) for k, v in parent.state_dict().items())
+    parent.eval(), child.eval()
+    images = torch.rand(2, 1, 64, 96)
+    with torch.no_grad():
+        (coarse_parent, fine_parent), (coarse_child, fine_child) = parent.backbone(images), child.backbone(images)
+    assert torch.equal(coarse_parent, coarse_child)
+    assert fine_parent.shape == (2, 64, 16, 24) and fine_child.shape == (2, 64, 32, 48)
+    # the added level is a residual that starts at zero: the parent's fine features, upsampled
+    upsampled = torch.nn.functional.interpolate(fine_parent, size=(32, 48), mode="bilinear", align_corners=True)
+    torch.testing.assert_close(fine_child, upsampled)
+    # matching refuses the parent's weights: the added layers would run untrained
+    with pytest.raises(CheckpointError, match="holds matchformer mini_la weights.*Pass a trained mini_la_half"):
+        Matcher({"variant": "mini_la_half", "weights": str(tmp_path / "parent.pt")})
+    # its own checkpoints load strictly: one that lacks the added layers is refused, naming them
+    state = {k: v for k, v in child.state_dict().items() if not k.startswith("backbone.layer0")}
+    torch.save({"format": "scenes_hloc", "format_version": 1, "arch": "matchformer", "variant": "mini_la_half",
+                "model": state, "config": {}, "meta": {}}, tmp_path / "truncated.pt")
+    with pytest.raises(CheckpointError, match=r"missing keys .*backbone\.layer0"):
+        build_network("mini_la_half", tmp_path / "truncated.pt")
+    with pytest.raises(CheckpointError, match="checkpoint of matchformer mini_la_half, but matchformer mini_la was requested"):
+        save_checkpoint(tmp_path / "child.pt", child, "matchformer", "mini_la_half")
+        build_network("mini_la", tmp_path / "child.pt")

@@ -117,6 +117,36 @@ def test_frozen_batchnorm_trains_weights_and_keeps_the_statistics(indoor_320, tm
     assert any(not torch.equal(trained[k], reference[k]) for k in reference if k.endswith("weight"))
 
 
+def test_train_only_trains_the_named_layers_and_keeps_the_rest_as_loaded(indoor_320, tmp_path):
+    from scenes_hloc.models.checkpoint import save_checkpoint
+    from scenes_hloc.models.matchformer import build_network
+    torch.manual_seed(3)
+    parent, _ = build_network("mini_la")
+    save_checkpoint(tmp_path / "parent.pt", parent, "matchformer", "mini_la")
+    depth_only = [{"collection": str(indoor_320), "supervision": "depth"}]
+    conf = _config(indoor_320, tmp_path / "run", steps=2, data={"train": depth_only},
+                   model={"conf": "scenes_half", "weights": str(tmp_path / "parent.pt")},
+                   loss={"correspondence": {"coarse_weight": 0.0}},
+                   optim={"train_only": ["backbone.layer0", "fine_preprocess"]})
+    trained, header = read_checkpoint(trainer.main(conf))
+    assert header["variant"] == "mini_la_half"
+    reference = parent.state_dict()
+    frozen = [k for k in reference if not k.startswith("fine_preprocess")]
+    assert all(torch.equal(trained[k], reference[k]) for k in frozen)  # BatchNorm statistics included
+    assert any(not torch.equal(trained[k], reference[k]) for k in reference if k.startswith("fine_preprocess"))
+    added = [k for k in trained if k not in reference]
+    assert added and all(k.startswith("backbone.layer0") for k in added)
+    assert int(trained["backbone.layer0.1.num_batches_tracked"]) == 2  # the added level's statistics train
+    assert all(r["coarse_gt"] == 0 for r in _log(tmp_path / "run") if r["kind"] == "train")
+
+    conf["loss"]["correspondence"] = {}  # the log-space coarse loss on a frozen coarse level: no gradient to take
+    with pytest.raises(ValueError, match="set loss.correspondence.coarse_weight to 0"):
+        trainer.main({**conf, "output": str(tmp_path / "coarse")})
+    conf["optim"]["train_only"] = ["backbone.layer9"]
+    with pytest.raises(ConfigError, match=r"train_only: no parameter name starts with \['backbone\.layer9'\]"):
+        trainer.main({**conf, "output": str(tmp_path / "other")})
+
+
 def test_keep_best_scores_the_start_and_keeps_the_best_checkpoint(indoor_320, tmp_path):
     """Agreement with reference F's (here from the poses) at step 0 and at every evaluation; best.pt is the
     checkpoint of the best score (for an uncertainty, the lowest), the starting weights included."""

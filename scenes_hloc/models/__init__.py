@@ -81,6 +81,12 @@ confs = {
         "model": {"name": "matchformer", "variant": "mini_la_half", "weights": None, "min_long_side": 960},
         "preprocessing": {"grayscale": True, "resize_max": 960},
     },
+    # the same with a 9 x 9 fine window, which reaches as far (8 px) as scenes_real's 5 x 5 at 1/4
+    # (configs/pretrain_scenes_half_w9.yaml); not shipped
+    "scenes_half_w9": {
+        "model": {"name": "matchformer", "variant": "mini_la_half_w9", "weights": None, "min_long_side": 960},
+        "preprocessing": {"grayscale": True, "resize_max": 960},
+    },
     "scenes_synth_drone": {
         "model": {"name": "matchformer", "variant": "mini_la",
                   "weights": str(PACKAGED_WEIGHTS / "scenes_synth_drone.pt"), "min_long_side": 640},

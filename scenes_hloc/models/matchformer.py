@@ -10,8 +10,9 @@ Variants (official checkpoints, from the Google-Drive folder linked in the Match
 | large_sea | indoor-large-SEA.ckpt   | 2    | SEA       | 256 ch @1/8, 128 @1/2 |
 
 and the package's own, trained here: ``mini_la`` (lite-LA at widths 64/128/192/256: 128 ch @1/8, 64 @1/4) and
-``mini_la_half``, mini_la with a convolutional fine level at 1/2 (64 ch; ``fine_stem`` in the backbone), which
-starts from a mini_la checkpoint (its ``extends``): the new layers are initialised, everything else is loaded.
+``mini_la_half``, mini_la with a convolutional fine level at 1/2 (64 ch; ``fine_stem`` in the backbone), and
+``mini_la_half_w9``, the same with a 9 x 9 fine window; both start from a mini_la checkpoint (their ``extends``):
+the new layers are initialised, everything else is loaded.
 """
 
 import sys
@@ -45,6 +46,9 @@ VARIANTS = {
                      "sr_ratios": [1, 1, 1, 1], "embed_dims": [64, 128, 192, 256], "fine_stem": 32,
                      "extends": "mini_la"},
 }
+# the same with a 9 x 9 fine window: at 1/2 it reaches 8 px as mini_la's 5 x 5 window does at 1/4 (5 x 5 at 1/2, as
+# in LoFTR, reaches 4 px, half a coarse cell: the edge of the window for a correct coarse match's farthest target)
+VARIANTS["mini_la_half_w9"] = {**VARIANTS["mini_la_half"], "window_size": 9}
 # state keys of the layers that a variant adds to the one it extends (initialised when starting from that one)
 EXTENSION_KEYS = ("backbone.layer0",)
 OFFICIAL_EMBED_DIMS = [128, 192, 256, 512]
@@ -67,7 +71,7 @@ def network_config(variant, thr=0.2, border_rm=0, tile_tokens=4096):
                      "num_heads": spec["num_heads"], "sr_ratios": spec["sr_ratios"], "tile_tokens": tile_tokens,
                      "fine_stem": spec.get("fine_stem", 0)},
         "coarse": {"thr": thr, "border_rm": border_rm, "dsmax_temperature": 0.1},
-        "fine_preprocess": {"d_model_c": coarse_dim, "d_model_f": dims[0], "window_size": 5,
+        "fine_preprocess": {"d_model_c": coarse_dim, "d_model_f": dims[0], "window_size": spec.get("window_size", 5),
                             "concat_coarse_feat": True},
     }
 

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 
 from .. import logger
 from ..config import merge
+from .checkpoint import CheckpointError
 
 PRECISIONS = ("fp32", "bf16")  # exact (the official math) / fast (bfloat16 autocast)
 
@@ -214,6 +215,12 @@ class DetectorFreeMatcher(nn.Module):
         self.net, self.checkpoint_header = arch.build_network(
             conf["variant"], conf["weights"], match_threshold=conf["match_threshold"], border_rm=conf["border_rm"],
             **{key: conf[key] for key in self.network_options})
+        started_from = (self.checkpoint_header or {}).get("variant", conf["variant"])
+        if started_from != conf["variant"]:
+            raise CheckpointError(
+                f"{conf['weights']} holds {arch.ARCH} {started_from} weights, which {conf['variant']} starts from to "
+                f"train its added layers; matching would use those untrained. Pass a trained {conf['variant']} "
+                f"checkpoint (or use a {started_from} conf).")
         self.net.eval()
 
     def fit(self, image0, image1):
