@@ -14,6 +14,7 @@ import argparse
 import json
 import statistics
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -90,8 +91,9 @@ def parse_weights(items):
     weights = {}
     for item in items:
         name, sep, path = item.partition("=")
-        if not sep or name not in confs:
-            raise SystemExit(f"--weights takes CONF=PATH with CONF one of {', '.join(sorted(confs))}; got '{item}'")
+        if not sep or name not in confs or not Path(path).is_file():
+            raise SystemExit(f"--weights takes CONF=PATH with CONF one of {', '.join(sorted(confs))} and PATH an "
+                             f"existing checkpoint file; got '{item}'")
         weights[name] = path
     return weights
 

@@ -1,12 +1,12 @@
 """Sub-pixel accuracy of matchers: distance of their matches from the depth-warped truth.
 
     python benchmarks/bench_refinement.py --collection outputs/pretrain_scenes_base/data/indoor-val [--pairs 40] \
-        [--models CONF=WEIGHTS ...]
+        [--weights CONF=PATH ...]
 
 For each pair, keypoints1 of every match are warped into image0 with depth and pose (unoccluded
 ones only) and compared with keypoints0. Rows: the shipped base run at its render size, at twice and
-at three times it (its conf's long side, min_long_side 960), and SIFT; ``--models`` adds registry confs run with
-the given weights (e.g. ``scenes_half=outputs/pretrain_scenes_half/model.pt``). Prints a table of pixel-error
+at three times it (its conf's long side, min_long_side 960), and SIFT; ``--weights`` adds registry confs run with
+the given weights (e.g. ``scenes_half=outputs/pretrain_scenes_half/model.pt``; as in bench_matchers.py). Prints a table of pixel-error
 percentiles.
 """
 import argparse
@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from bench_matchers import parse_weights
 
 from scenes_hloc.data.depth import depth_path, read_depth, relative_transform
 from scenes_hloc.geometry import warp_points_with_depth
@@ -41,7 +43,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--collection", type=Path, required=True, help="posed collection with depth/ (synthetic)")
     parser.add_argument("--pairs", type=int, default=40, help="first N pairs of pairs-test.txt")
-    parser.add_argument("--models", nargs="*", default=[], metavar="CONF=WEIGHTS",
+    parser.add_argument("--weights", nargs="*", default=[], metavar="CONF=PATH",
                         help="extra rows: a registry conf with a checkpoint")
     args = parser.parse_args()
     pairs = parse_pairs(args.collection / "pairs-test.txt")[:args.pairs]
@@ -50,10 +52,7 @@ def main():
             "scenes_base at twice it": get_conf("scenes_base", min_long_side=640),
             "scenes_base (its conf, long side 960)": get_conf("scenes_base"),
             "sift": get_conf("sift")}
-    for item in args.models:
-        name, sep, weights = item.partition("=")
-        if not sep or not Path(weights).is_file():
-            raise SystemExit(f"--models takes CONF=WEIGHTS with an existing checkpoint file; got '{item}'")
+    for name, weights in parse_weights(args.weights).items():
         rows[f"{name} ({weights})"] = get_conf(name, weights=weights)
     print(f"| matcher ({len(pairs)} pairs) | matches | median px | 90 % px | < 0.5 px | < 1 px |")
     print("|---|---|---|---|---|---|")
