@@ -145,3 +145,8 @@ def test_mini_la_half_starts_from_a_mini_la_checkpoint_and_refines_on_a_half_res
     with pytest.raises(CheckpointError, match="checkpoint of matchformer mini_la_half, but matchformer mini_la was requested"):
         save_checkpoint(tmp_path / "child.pt", child, "matchformer", "mini_la_half")
         build_network("mini_la", tmp_path / "child.pt")
+    # a large (stride-2) backbone's finest level is 1/2 already
+    config = network_config("large_la")
+    config["backbone"]["fine_stem"] = 32
+    with pytest.raises(ValueError, match="fine_stem adds a 1/2 level to a lite"), torch.device("meta"):
+        MatchFormer(config)

@@ -319,6 +319,9 @@ def test_config_errors_name_the_file_and_key(tmp_path):
     path.write_text("loss: {lambda: 1.5}\ndata:\n  train: [{collection: x}]\n")
     with pytest.raises(ConfigError, match="lambda"):
         trainer.load_config(path)
+    path.write_text("optim: {train_only: backbone}\ndata:\n  train: [{collection: x}]\n")
+    with pytest.raises(ConfigError, match=r"'optim\.train_only' must be null or a list of parameter-name prefixes"):
+        trainer.load_config(path)
 
 
 def test_shipped_training_configs_load():
