@@ -18,6 +18,7 @@ import shutil
 import time
 from pathlib import Path
 
+from bench_matchers import made_with
 from scenes_hloc.io.pairs import parse_pairs, write_pairs
 from scenes_hloc.pipelines import adapt, demo
 
@@ -78,6 +79,7 @@ def main():
           f"{len(parse_pairs(eval_pairs))} "
           f"posed pairs for the benchmark; {overrides}; selected: {result['selected']} (step {result['best_step']}); "
           f"{(time.perf_counter() - start) / 60:.1f} min this call")
+    print(made_with({args.domain: rendered}))
     print(adapt.report_table(result["rows"]))
 
 

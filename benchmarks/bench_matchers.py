@@ -16,12 +16,11 @@ import statistics
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pycolmap
 import torch
 
 from scenes_hloc import evaluate
+from scenes_hloc.data.prepare import library_versions, recorded_libraries
 from scenes_hloc.io import atomic_write
 from scenes_hloc.models import confs, get_conf, load_model
 
@@ -69,8 +68,16 @@ def run(name, images, model, pairs, weights, device, epi_threshold=5e-4):
 def install_versions():
     """The versions of the libraries a score depends on besides the weights: the same weights on collections rendered
     by two installs have read 1-2 AUC@10 apart (README, "The coarse confidence threshold at test time")."""
-    return {"torch": torch.__version__, "opencv": cv2.__version__, "numpy": np.__version__,
-            "pycolmap": pycolmap.__version__}
+    return {"torch": torch.__version__, **library_versions(), "pycolmap": pycolmap.__version__}
+
+
+def made_with(folders):
+    """One line naming the library versions each collection in {name: folder} was made with (its libraries.json):
+    scores compare across tables only on collections made by the same versions."""
+    def versions(folder):
+        recorded = recorded_libraries(folder)
+        return ", ".join(f"{name} {version}" for name, version in recorded.items()) if recorded else "not recorded"
+    return "Collections made with: " + "; ".join(f"{name} {versions(folder)}" for name, folder in folders.items())
 
 
 def cached_summary(cache, weights, measure):

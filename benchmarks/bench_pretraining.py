@@ -21,7 +21,7 @@ rerun with the same weights on the same install; prints one table and writes ``r
 import argparse
 from pathlib import Path
 
-from bench_matchers import cached_summary
+from bench_matchers import cached_summary, made_with
 from scenes_hloc import evaluate
 from scenes_hloc.config import check_number
 from scenes_hloc.io import atomic_write
@@ -97,7 +97,7 @@ def main():
     lines = ["| model | " + " | ".join(f"{columns[s]} ({table[next(iter(table))][s]['n_pairs']} pairs)"
                                      for s in args.sets) + " |", "|---" * (len(args.sets) + 1) + "|"]
     lines += [f"| {name} | " + " | ".join(cell(rows[s]) for s in args.sets) + " |" for name, rows in table.items()]
-    text = "\n".join(lines) + "\n"
+    text = "\n".join(lines + ["", made_with({s: SETS[s]["images"].parent for s in args.sets})]) + "\n"
     print("\n" + text)
     with atomic_write(args.output / "results.md") as tmp:
         tmp.write_text(text)

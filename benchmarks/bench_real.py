@@ -21,8 +21,9 @@ import json
 import statistics
 from pathlib import Path
 
-from bench_matchers import add_matcher_arguments, build_error, cached_summary, matcher_setup, run
+from bench_matchers import add_matcher_arguments, build_error, cached_summary, made_with, matcher_setup, run
 from scenes_hloc.data import posed_sequence, stereo_rig
+from scenes_hloc.data.prepare import recorded_libraries
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.viz import plot_bars
@@ -70,7 +71,7 @@ def main():
 
     header = "| conf | " + " | ".join(f"{c} AUC@5 / 10 / 20, P" for c in folders) + " | mean AUC@10 |"
     counts = ", ".join(f"{c} ({len(parse_pairs(f / 'pairs.txt'))} pairs)" for c, f in folders.items())
-    lines = [f"Posed collections: {counts}", "", header, "|---" * (len(folders) + 2) + "|"]
+    lines = [f"Posed collections: {counts}", made_with(folders), "", header, "|---" * (len(folders) + 2) + "|"]
     for name, rows in table.items():
         cells = [f"{r['auc@5']:.1f} / **{r['auc@10']:.1f}** / {r['auc@20']:.1f}, {r['precision']:.1f}"
                  for r in rows.values()]
@@ -82,7 +83,9 @@ def main():
     with atomic_write(args.output / "results.md") as tmp:
         tmp.write_text(text)
     with atomic_write(args.output / "results.json") as tmp:
-        tmp.write_text(json.dumps({"collections": {c: str(f) for c, f in folders.items()}, "scores": table}, indent=2))
+        tmp.write_text(json.dumps({"collections": {c: str(f) for c, f in folders.items()},
+                                   "made_with": {c: recorded_libraries(f) for c, f in folders.items()},
+                                   "scores": table}, indent=2))
     plot_bars(args.output / "results.png", {name: {c: r["auc@10"] for c, r in rows.items()}
                                             for name, rows in table.items()},
               title="relative-pose AUC@10 on posed collections (benchmarks/bench_real.py)")

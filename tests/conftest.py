@@ -1,4 +1,6 @@
 """Collections rendered once per test session and shared by the tests that only read them."""
+import logging
+
 import pytest
 import torch
 
@@ -19,6 +21,15 @@ def fast_base(monkeypatch):
     pixels) for tests of the plumbing around their matches, not of their accuracy."""
     for name in ("scenes", "scenes_base", "scenes_photo", "scenes_real"):
         monkeypatch.setitem(models.confs[name]["model"], "min_long_side", 320)
+
+
+@pytest.fixture
+def package_log(caplog):
+    """caplog with the package's log records: its logger does not propagate to the root."""
+    logger = logging.getLogger("scenes_hloc")
+    logger.addHandler(caplog.handler)
+    yield caplog
+    logger.removeHandler(caplog.handler)
 
 
 @pytest.fixture(autouse=True, scope="session")

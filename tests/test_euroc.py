@@ -1,4 +1,3 @@
-import logging
 
 import cv2
 import numpy as np
@@ -253,12 +252,7 @@ def test_missing_test_sequence_is_an_error(tmp_path):
         euroc.main(tmp_path, tmp_path / "out")
 
 
-def test_partial_ground_truth_warns(tmp_path, caplog):
+def test_partial_ground_truth_warns(tmp_path, package_log):
     write_sequence(tmp_path, "V2_01_easy", [0.0, 0.3, 0.6], nadir_body, (0.2, 1.0))
-    logger = logging.getLogger("scenes_hloc")
-    logger.addHandler(caplog.handler)  # the package logger does not propagate to the root
-    try:
-        timestamps, *_ = euroc.sequence_poses(tmp_path / "V2_01_easy", frame_step=1, max_gap_s=0.05)
-    finally:
-        logger.removeHandler(caplog.handler)
-    assert len(timestamps) == 2 and "1 of 3 frames" in caplog.text
+    timestamps, *_ = euroc.sequence_poses(tmp_path / "V2_01_easy", frame_step=1, max_gap_s=0.05)
+    assert len(timestamps) == 2 and "1 of 3 frames" in package_log.text

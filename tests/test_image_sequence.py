@@ -8,6 +8,7 @@ import torch
 
 from scenes_hloc.config import ConfigError
 from scenes_hloc.data import image_sequence
+from scenes_hloc.data.prepare import library_versions, recorded_libraries
 from scenes_hloc.data.depth import relative_transform
 from scenes_hloc.geometry import epipolar_errors, fundamental_from_pose
 from scenes_hloc.io.colmap import posed_images, read_model
@@ -39,6 +40,7 @@ def test_pairs_are_frames_gaps_apart_and_validation_is_the_last_block(sequence):
     assert max(index[n] for pair in train for n in pair) == 17 and min(index[n] for pair in val for n in pair) == 18
     record = json.loads((collection / "collection.json").read_text())
     assert record["licence"] == image_sequence.confs["visp_cube"]["licence"]
+    assert recorded_libraries(collection) == library_versions()
     assert record["counts"]["train"]["pairs"] == 33 and record["counts"]["val"]["pairs"] == 9
 
 

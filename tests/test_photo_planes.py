@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from scenes_hloc.data import photo_planes
+from scenes_hloc.data.prepare import library_versions, recorded_libraries
 from scenes_hloc.data.depth import depth_path, read_depth, relative_transform
 from scenes_hloc.geometry import warp_points_with_depth
 from scenes_hloc.io.colmap import posed_images, read_model
@@ -53,6 +54,7 @@ def test_views_are_the_photographs_at_their_poses_and_depths(planes):
     assert np.median(correlations) > 0.8 and min(correlations) > 0.5
     record = json.loads((planes / "collection.json").read_text())
     assert record["photographs"]["coffee.png"].startswith("CC0") and len(record["val_photographs"]) == 2
+    assert recorded_libraries(planes) == library_versions()
     val_pairs = parse_pairs(planes / "pairs-val.txt")
     assert {p.rsplit("_", 1)[0] for pair in val_pairs for p in pair} <= {n[:-4] for n in record["val_photographs"]}
 

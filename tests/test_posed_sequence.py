@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from scenes_hloc.data import posed_sequence
+from scenes_hloc.data.prepare import library_versions, recorded_libraries
 from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.pairs import parse_pairs
 
@@ -68,6 +69,7 @@ def conf(**changes):
 def test_sequence_collection_keeps_the_poses_and_pairs_by_rotation(tmp_path):
     output = posed_sequence.main(write_sequence(tmp_path / "seq"), tmp_path / "collection", conf())
     summary = json.loads((output / "collection.json").read_text())
+    assert recorded_libraries(output) == library_versions()
     # each image with the first later one turned by >= 10 degrees (12 - 0, 16 - 4, 20 - 8, 24 - 12)
     expected = [(1, 4), (2, 5), (3, 6), (4, 7)]
     assert parse_pairs(output / "pairs.txt") == [(f"Image_{i:04d}.png", f"Image_{j:04d}.png") for i, j in expected]

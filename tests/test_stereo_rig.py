@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from scenes_hloc.data import stereo_rig
+from scenes_hloc.data.prepare import library_versions, recorded_libraries
 from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.pairs import parse_pairs
 
@@ -67,6 +68,7 @@ def test_calibrated_rig_collection_has_the_true_relative_pose(tmp_path):
     summary = json.loads((output / "collection.json").read_text())
     assert summary["pairs"] == 8 and summary["rms_px"]["rig"] < 0.3, summary
     assert summary["corner_epipolar_error_px"]["median"] < 0.2, summary
+    assert recorded_libraries(output) == library_versions()
 
     images = posed_images(read_model(output / "sparse"))
     pairs = parse_pairs(output / "pairs.txt")

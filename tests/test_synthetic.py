@@ -1,4 +1,5 @@
 """The synthetic renderer: determinism, exact geometry, photometric consistency, pairs and domains."""
+import json
 from pathlib import Path
 
 import cv2
@@ -75,6 +76,21 @@ def test_a_finished_render_is_reused_and_another_configuration_refused(indoor):
     with pytest.raises(synthetic.ConfigError, match=r"config\.yaml was made with another configuration "
                                                     r"\(num_images: \d+ -> 4; seed: \d+ -> 1\)"):
         synthetic.main(small_config("synth_indoor", **CLEAN_SENSOR), indoor, num_images=4, seed=1)
+
+
+def test_a_collection_records_the_libraries_that_rendered_it_and_a_reuse_by_others_warns(tmp_path, package_log):
+    root = synthetic.main(small_config("synth_indoor"), tmp_path / "room", num_images=4)
+    record = root / "libraries.json"
+    assert json.loads(record.read_text()) == {"opencv": cv2.__version__, "numpy": np.__version__}
+    written = (root / "images" / "000000.png").stat().st_mtime_ns
+    package_log.clear()
+    synthetic.main(small_config("synth_indoor"), root, num_images=4)
+    assert "made with" not in package_log.text
+    record.write_text(json.dumps({"opencv": "4.0.0", "numpy": np.__version__}))
+    assert synthetic.main(small_config("synth_indoor"), root, num_images=4) == root
+    assert f"made with opencv 4.0.0 (this install: {cv2.__version__})" in package_log.text
+    assert "numpy" not in package_log.text
+    assert (root / "images" / "000000.png").stat().st_mtime_ns == written  # kept as it is, not rendered again
 
 
 def test_supersampling_keeps_depth_and_registration(tmp_path):

@@ -26,7 +26,7 @@ from ..io import atomic_write
 from ..io.pairs import write_pairs
 from ..io.supervision import read_inliers, read_supervision
 from ..training import bootstrap
-from .prepare import write_image
+from .prepare import record_libraries, warn_if_other_libraries, write_image
 
 confs = {
     "visp_cube": {
@@ -66,6 +66,7 @@ def main(conf, source, output, overrides=None, device=None):
     if settings_path.exists():
         config_io.check_unchanged(json.loads(settings_path.read_text()), settings, settings_path)
         if record_path.exists():
+            warn_if_other_libraries(output)
             return output
     if not Path(source).is_dir():
         raise FileNotFoundError(f"Sequence folder {source} does not exist.")
@@ -99,6 +100,7 @@ def main(conf, source, output, overrides=None, device=None):
         counts[subset] = {"frames": len(members), "pairs": len(pairs), "supervised": len(read_supervision(supervision)),
                           "median_inliers": float(np.median(inliers)) if inliers else 0.0}
     record = {"settings": settings, "provenance": conf["provenance"], "licence": conf["licence"], "counts": counts}
+    record_libraries(output)
     with atomic_write(record_path) as tmp:
         tmp.write_text(json.dumps(record, indent=1))
     logger.info("Image sequence %s: %s in %s", name, counts, output)

@@ -27,7 +27,7 @@ from .. import logger
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
-from .prepare import write_image
+from .prepare import record_libraries, warn_if_other_libraries, write_image
 from .sensor import apply_sensor
 
 confs = {
@@ -165,6 +165,7 @@ def main(conf, source, output, licences=None):
         previous = json.loads(record_path.read_text())
         config_io.check_unchanged({"conf": previous["conf"], "source": previous["source"]},
                                   {"conf": conf, "source": str(source)}, record_path)
+        warn_if_other_libraries(output)
         return output
     source_name = str(source)
     if source_name == "skimage":
@@ -215,6 +216,7 @@ def main(conf, source, output, licences=None):
                       [(width, height)] * len(names))
     record = {"conf": conf, "photographs": {p.name: (licences or {}).get(p.name, "unknown") for p in photos},
               "source": source_name, "val_photographs": [p.name for p in photos[split:]]}
+    record_libraries(output)
     with atomic_write(output / "collection.json") as tmp:
         tmp.write_text(json.dumps(record, indent=1))
     logger.info("Photo planes: %d photographs, %d views, %d train / %d val pairs in %s", len(photos), len(names),

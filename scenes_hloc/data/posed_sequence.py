@@ -29,7 +29,7 @@ from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
 from ..matching import read_image
-from .prepare import write_image
+from .prepare import record_libraries, warn_if_other_libraries, write_image
 
 confs = {
     "visp_castle": {
@@ -105,6 +105,7 @@ def main(source, output, conf="visp_castle"):
     conf = confs[conf] if isinstance(conf, str) else conf
     source, output = Path(source), Path(output)
     if (output / "collection.json").exists():
+        warn_if_other_libraries(output)
         return output
     image_paths, pose_paths = sorted(source.glob(conf["images"])), sorted(source.glob(conf["poses"]))
     if len(image_paths) < 2 or len(image_paths) != len(pose_paths):
@@ -152,6 +153,7 @@ def main(source, output, conf="visp_castle"):
                "sift_epipolar_error_px": {"median_of_pairs": float(np.median(checked)) if checked else None,
                                           "worst_pair": float(max(checked)) if checked else None,
                                           "pairs_checked": len(checked), "pairs": checks}}
+    record_libraries(output)
     with atomic_write(output / "collection.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
     logger.info("Posed sequence %s: %d images, %d pairs, SIFT inliers %.3f px (median over pairs) from their "

@@ -3,14 +3,22 @@
 Intrinsics follow hloc's pixel convention (centre of the top-left pixel at (0, 0)). OpenCV's
 resize aligns pixel centres the same way (src = (dst + 0.5) / scale - 0.5), so a resize by s maps
 a principal point c to (c + 0.5) s - 0.5 and a focal length f to f s.
+
+Every collection records the versions of the libraries that made its pixels (``libraries.json``): OpenCV, which
+the package does not pin, samples, blurs, warps and encodes them, and the same settings rendered by two installs
+have given images on which the same weights score 1-2 AUC@10 apart.
 """
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import yaml
 
+from .. import logger
 from ..io import atomic_write
+
+LIBRARIES_FILE = "libraries.json"
 
 
 def centre_crop_box(width, height, target_width, target_height):
@@ -59,8 +67,41 @@ def write_image(path, image):
 
 
 def write_config(output_dir, conf):
-    """``<output_dir>/config.yaml``: the resolved preparation settings, for provenance and readers."""
+    """``<output_dir>/config.yaml``: the resolved preparation settings, for provenance and readers (and the
+    libraries that made the images, ``record_libraries``)."""
+    record_libraries(output_dir)
     path = Path(output_dir) / "config.yaml"
     with atomic_write(path) as tmp:
         tmp.write_text(yaml.safe_dump(conf, sort_keys=False))
     return path
+
+
+def library_versions():
+    """{library: version} of this install's libraries that shape a collection's pixels (numpy draws its noise)."""
+    return {"opencv": cv2.__version__, "numpy": np.__version__}
+
+
+def record_libraries(output_dir):
+    """Write ``<output_dir>/libraries.json`` with ``library_versions()``; the writers call it before their
+    completion record, so a complete collection always has it."""
+    with atomic_write(Path(output_dir) / LIBRARIES_FILE) as tmp:
+        tmp.write_text(json.dumps(library_versions(), indent=1))
+
+
+def recorded_libraries(output_dir):
+    """The library versions that made the collection in ``output_dir``, or None when it records none (made before
+    collections recorded them)."""
+    path = Path(output_dir) / LIBRARIES_FILE
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def warn_if_other_libraries(output_dir):
+    """A reused collection is kept as it is (a resumed training must see the data it started with), but when other
+    library versions made it, scores on it compare only with scores on collections made by those: say so."""
+    recorded, current = recorded_libraries(output_dir), library_versions()
+    if recorded is not None and recorded != current:
+        changed = ", ".join(f"{name} {recorded.get(name)} (this install: {version})"
+                            for name, version in current.items() if recorded.get(name) != version)
+        logger.warning(f"{output_dir} was made with {changed}: its images may differ from what this install makes "
+                       "with the same settings, so compare scores on it only with scores on collections made by "
+                       "the same libraries.")

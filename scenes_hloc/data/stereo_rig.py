@@ -25,7 +25,7 @@ from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
 from ..matching import read_image
-from .prepare import write_image
+from .prepare import record_libraries, warn_if_other_libraries, write_image
 
 confs = {
     "opencv_stereo": {
@@ -94,6 +94,7 @@ def main(source, output, conf="opencv_stereo"):
     conf = confs[conf] if isinstance(conf, str) else conf
     source, output = Path(source), Path(output)
     if (output / "collection.json").exists():
+        warn_if_other_libraries(output)
         return output
     lefts, rights = sorted(source.glob(conf["left"])), sorted(source.glob(conf["right"]))
     if not lefts or len(lefts) != len(rights):
@@ -145,6 +146,7 @@ def main(source, output, conf="opencv_stereo"):
                "baseline_direction": (rig["t"] / np.linalg.norm(rig["t"])).round(4).tolist(),
                "rotation_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(rig["R"])[0]))),
                "corner_epipolar_error_px": {"median": float(np.median(errors)), "max": float(errors.max())}}
+    record_libraries(output)
     with atomic_write(output / "collection.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
     logger.info("Stereo collection %s: %d pairs, rig RMS %.3f px, board corners %.3f px (median) from their "

@@ -9,6 +9,8 @@
   world-to-camera poses used for rendering (no 3D points);
 - ``pairs-train.txt`` / ``pairs-test.txt`` (and ``pairs-val.txt`` with ``val_fraction``) hloc pairs whose
   true overlap lies in ``overlap_range``;
+- ``libraries.json`` the versions of OpenCV and numpy that rendered it (``prepare.record_libraries``: a reused
+  collection made by other versions is kept, with a warning);
 - ``config.yaml`` the resolved configuration, for provenance. It is written last: a folder with it is complete,
   and is returned as it is when asked for again with the same configuration; another one is refused, naming
   the changed keys.
@@ -41,6 +43,7 @@ from ..geometry import warp_points_with_depth
 from ..io import atomic_write
 from ..io.colmap import write_posed_model
 from ..io.pairs import write_pairs
+from .prepare import record_libraries, warn_if_other_libraries
 from .render import render
 from .scene import PHOTOS, build_scene
 from .sensor import apply_sensor
@@ -260,6 +263,7 @@ def main(config, output_dir, num_images=None, seed=None):
     record = output_dir / "config.yaml"
     if record.exists():
         check_unchanged(yaml.safe_load(record.read_text()), conf, record, defaults=DEFAULTS)
+        warn_if_other_libraries(output_dir)
         return output_dir
     width, height = conf["image_size"]
     K = intrinsics(conf)
@@ -322,6 +326,7 @@ def main(config, output_dir, num_images=None, seed=None):
 
     write_posed_model(output_dir / "sparse", names, np.repeat(K[None], len(names), 0), R_all, t_all,
                       np.repeat([[width, height]], len(names), 0))
+    record_libraries(output_dir)
     with atomic_write(output_dir / "config.yaml") as tmp:
         tmp.write_text(yaml.safe_dump(conf, sort_keys=False))
     return output_dir
