@@ -99,6 +99,25 @@ def test_the_trainer_renders_a_missing_photo_plane_collection(tmp_path):
     assert len(list((root / "images").iterdir())) == 2 * len(photo_planes.SKIMAGE_PHOTOS)
 
 
+def test_a_folder_of_one_packages_photographs_takes_one_licence_and_may_hold_none_out(tmp_path):
+    from scenes_hloc.training import trainer
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for name in ("a.png", "b.jpg"):
+        cv2.imwrite(str(folder / name), cv2.GaussianBlur(rng.integers(0, 255, (300, 400, 3), np.uint8), (5, 5), 1))
+    root = tmp_path / "planes"
+    conf = trainer.load_config({"data": {"train": [{"collection": str(root), "supervision": "depth", "render": {
+        "config": "photo_planes", "overrides": {"source": str(folder), "licence": "GPL-2+ (a package)",
+                                                "views_per_photo": 3, "val_photos": 0}}}]}})
+    trainer.render_missing_collections(conf)
+    record = json.loads((root / "collection.json").read_text())
+    assert record["photographs"] == {"a.png": "GPL-2+ (a package)", "b.jpg": "GPL-2+ (a package)"}
+    assert record["val_photographs"] == [] and (root / "pairs-val.txt").read_text() == ""
+    assert {name.rsplit("_", 1)[0] for pair in parse_pairs(root / "pairs-train.txt") for name in pair} == {"a", "b"}
+
+
 def test_the_trainer_refuses_a_collection_on_disk_rendered_with_other_settings(planes):
     # the README's photo stage once listed prepare-photo-planes with its defaults before a finetune whose config
     # renders the planes at other settings: the finetune then trained on the wrong planes without a word

@@ -154,7 +154,8 @@ def render_view(photo, K, R, t, size):
 def main(conf, source, output, licences=None):
     """Render the photographs of ``source`` (a folder, or 'skimage') as posed plane collections into ``output``.
 
-    ``licences``: {file name: licence} of the photographs, written to collection.json (written last: a folder
+    ``licences``: {file name: licence} of the photographs, or one licence for all of them (a folder from one
+    package), written to collection.json (written last: a folder
     with it is complete, and is returned as it is when asked for again with the same settings; other settings
     are refused, naming them). Returns ``output``.
     """
@@ -214,6 +215,8 @@ def main(conf, source, output, licences=None):
         write_pairs(output / f"pairs-{name}.txt", [pair for pairs in members for pair in pairs])
     write_posed_model(output / "sparse", names, [K] * len(names), rotations, translations,
                       [(width, height)] * len(names))
+    if isinstance(licences, str):
+        licences = {p.name: licences for p in photos}
     record = {"conf": conf, "photographs": {p.name: (licences or {}).get(p.name, "unknown") for p in photos},
               "source": source_name, "val_photographs": [p.name for p in photos[split:]]}
     record_libraries(output)

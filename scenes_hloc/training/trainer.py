@@ -238,9 +238,9 @@ def check_evaluation(spec, keep_best, source):
 
 def render_missing_collections(conf):
     """Render every collection the config names but the disk lacks (main rank only): a synthetic room (``config``:
-    its YAML) or photo planes (``config: photo_planes``, ``overrides``: its settings and ``source``). A collection
-    on disk is reused when it was rendered with these settings and refused, naming the changed keys, when not:
-    the renderers record them."""
+    its YAML) or photo planes (``config: photo_planes``, ``overrides``: its settings, ``source`` and the
+    ``licence`` of a folder's photographs). A collection on disk is reused when it was rendered with these settings
+    and refused, naming the changed keys, when not: the renderers record them."""
     from ..data import photo_planes, synthetic
     specs = conf["data"]["train"] + ([conf["data"]["eval"]] if conf["data"]["eval"] else [])
     for spec in specs:
@@ -251,7 +251,8 @@ def render_missing_collections(conf):
                                  open_keys=("overrides",))
         if render["config"] == "photo_planes":
             settings = dict(render["overrides"])
-            photo_planes.main(settings, settings.pop("source", "skimage"), root)
+            source, licence = settings.pop("source", "skimage"), settings.pop("licence", None)
+            photo_planes.main(settings, source, root, licences=licence)
             continue
         base = config_io.resolve_bases(render["config"])
         synthetic.main(config_io.deep_update(base, render["overrides"]), root)
