@@ -80,14 +80,16 @@ def made_with(folders):
     return "Collections made with: " + "; ".join(f"{name} {versions(folder)}" for name, folder in folders.items())
 
 
-def cached_summary(cache, weights, measure):
-    """The summary JSON in ``cache`` when it was measured with ``weights`` on this install (``install_versions``),
-    else ``measure()``'s, stored there with both (so one table never mixes scores of two installs)."""
+def cached_summary(cache, weights, measure, conf=None):
+    """The summary JSON in ``cache`` when it was measured with ``weights`` (run with registry ``conf``, where the
+    cache's name does not say it) on this install (``install_versions``), else ``measure()``'s, stored there with
+    them (so one table never mixes scores of two installs, or of two confs under one name)."""
+    identity = {"weights": weights, "versions": install_versions(), **({"conf": conf} if conf else {})}
     if cache.exists():
         cached = json.loads(cache.read_text())
-        if cached["weights"] == weights and cached.get("versions") == install_versions():
+        if all(cached.get(key) == value for key, value in identity.items()):
             return cached
-    summary = {**measure(), "weights": weights, "versions": install_versions()}
+    summary = {**measure(), **identity}
     cache.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(cache) as tmp:
         tmp.write_text(json.dumps(summary, indent=2))

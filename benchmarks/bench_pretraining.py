@@ -16,7 +16,7 @@ synth_drone_bare --output outputs/bench_adapt_bare``): a textureless rendered do
 Every model runs with the registry conf ``--conf`` and its own weights; ``--match-threshold`` overrides the conf's
 coarse confidence threshold (a test-time setting, chosen here and never on the test collections). Scores are kept
 in ``--output/scores/NAME-SET.json`` (``scores/threshold-T/`` with ``--match-threshold T``) and read back on a
-rerun with the same weights on the same install; prints one table and writes ``results.md`` and ``results.png``.
+rerun with the same weights and ``--conf`` on the same install; prints one table and writes ``results.md`` and ``results.png``.
 """
 import argparse
 from pathlib import Path
@@ -42,7 +42,7 @@ SETS = {
 }
 
 
-def score(conf, weights, spec, cache):
+def score(conf_name, conf, weights, spec, cache):
     """{"auc@5", "auc@10", "auc@20", "precision"} or {"inliers", "inlier_ratio", "agreement"} of one model."""
     def measure():
         for key in ("images", "pairs", "model", "supervision"):
@@ -62,7 +62,7 @@ def score(conf, weights, spec, cache):
         write_pairs(listed, pairs)
         results = evaluate.main(spec["images"], spec["model"], listed, conf=conf, weights=weights)
         return {key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")}
-    return cached_summary(cache, weights, measure)
+    return cached_summary(cache, weights, measure, conf=conf_name)
 
 
 def main():
@@ -85,7 +85,7 @@ def main():
         check_number(args.match_threshold, "--match-threshold", "bench_pretraining", above=0, maximum=1)
         scores = scores / f"threshold-{args.match_threshold:g}"
     conf = get_conf(args.conf, match_threshold=args.match_threshold)
-    table = {name: {s: score(conf, weights, SETS[s], scores / f"{name}-{s}.json")
+    table = {name: {s: score(args.conf, conf, weights, SETS[s], scores / f"{name}-{s}.json")
                     for s in args.sets} for name, weights in models.items()}
 
     def cell(row):
