@@ -155,9 +155,8 @@ def main(conf, source, output, licences=None):
     """Render the photographs of ``source`` (a folder, or 'skimage') as posed plane collections into ``output``.
 
     ``licences``: {file name: licence} of the photographs, or one licence for all of them (a folder from one
-    package), written to collection.json (written last: a folder
-    with it is complete, and is returned as it is when asked for again with the same settings; other settings
-    are refused, naming them). Returns ``output``.
+    package), written to collection.json (written last: a folder with it is complete, and is returned as it is
+    when asked for again with the same settings; other settings are refused, naming them). Returns ``output``.
     """
     conf = config_io.merge(confs["default"], conf or {}, "photo_planes conf")
     output = Path(output)
