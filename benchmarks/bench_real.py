@@ -26,9 +26,10 @@ from scenes_hloc.data import posed_sequence, stereo_rig
 from scenes_hloc.data.prepare import recorded_libraries
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
+from scenes_hloc.models import confs
 from scenes_hloc.viz import plot_bars
 
-DEFAULT_CONFS = ["sift", "scenes", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat", "xfeat+lighterglue",
+DEFAULT_CONFS = ["sift", "scenes", "scenes_real", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat", "xfeat+lighterglue",
                  "disk+lightglue", "aliked+lightglue"]
 
 
@@ -66,8 +67,9 @@ def main():
         if reason is not None:
             skipped.append(f"skipped {name}: {reason}")
             continue
-        table[name] = {collection: score(folder, name, weights.get(name), args)
-                       for collection, folder in folders.items()}
+        # the cache keys on the file the conf runs with: the registry's default may point at another file later
+        resolved = weights.get(name) or confs[name]["model"].get("weights")
+        table[name] = {collection: score(folder, name, resolved, args) for collection, folder in folders.items()}
 
     header = "| conf | " + " | ".join(f"{c} AUC@5 / 10 / 20, P" for c in folders) + " | mean AUC@10 |"
     counts = ", ".join(f"{c} ({len(parse_pairs(f / 'pairs.txt'))} pairs)" for c, f in folders.items())

@@ -25,14 +25,16 @@ def test_the_default_is_a_shipped_general_model_distinct_from_the_demo_fine_tune
     default = confs["scenes"]["model"]["weights"]
     assert default in {c["model"]["weights"] for c in shipped_confs().values()}
     assert default != confs["scenes_synth_drone"]["model"]["weights"]
-    # each pre-training stage really changed the model it started from (photo from the rooms-only base, real from
-    # photo); frozen BatchNorm statistics stay the start's
-    for stage, start in (("scenes_photo", "scenes_base"), ("scenes_real", "scenes_photo")):
+    # each pre-training stage really changed the model it started from (photo from the rooms-only base, real and
+    # more_photos from photo); frozen BatchNorm statistics stay the start's
+    for stage, start in (("scenes_photo", "scenes_base"), ("scenes_real", "scenes_photo"),
+                         ("scenes_more_photos", "scenes_photo")):
         trained, _ = read_checkpoint(confs[stage]["model"]["weights"])
         initial, _ = read_checkpoint(confs[start]["model"]["weights"])
         assert trained.keys() == initial.keys()
         assert any(not torch.equal(trained[k], initial[k]) for k in trained if trained[k].is_floating_point()), stage
-    real, _ = read_checkpoint(confs["scenes_real"]["model"]["weights"])
     photo, _ = read_checkpoint(confs["scenes_photo"]["model"]["weights"])
-    statistics = [k for k in real if k.endswith(("running_mean", "running_var"))]
-    assert statistics and all(torch.equal(real[k], photo[k]) for k in statistics)
+    for stage in ("scenes_real", "scenes_more_photos"):
+        trained, _ = read_checkpoint(confs[stage]["model"]["weights"])
+        statistics = [k for k in trained if k.endswith(("running_mean", "running_var"))]
+        assert statistics and all(torch.equal(trained[k], photo[k]) for k in statistics), stage

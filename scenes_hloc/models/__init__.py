@@ -69,10 +69,18 @@ confs = {
     # scenes_photo after a fourth stage that adds real multi-view pairs without poses: frames of ViSP's hand-held
     # cube sequence, F from aliked+lightglue's matches (SCENES' epipolar losses), beside the rooms and planes
     # (configs/pretrain_scenes_real.yaml): the best of scenes_photo, this stage and its control without the
-    # sequence on the validation sets (benchmarks/bench_pretraining.py), so it is the default below
+    # sequence on the validation sets (benchmarks/bench_pretraining.py); the default until scenes_more_photos
     "scenes_real": {
         "model": {"name": "matchformer", "variant": "mini_la", "weights": str(PACKAGED_WEIGHTS / "scenes_real.pt"),
                   "min_long_side": 960},
+        "preprocessing": {"grayscale": True, "resize_max": 960},
+    },
+    # the same stage with twelve more photographs in the planes, Debian's mate-backgrounds nature wallpapers
+    # (configs/ablations/pretrain_real_more_photos.yaml): above scenes_real and that config's rerun by the rule set
+    # before its run (mean validation AUC@10 of the room, the planes and the bare hall), so it is the default below
+    "scenes_more_photos": {
+        "model": {"name": "matchformer", "variant": "mini_la",
+                  "weights": str(PACKAGED_WEIGHTS / "scenes_more_photos.pt"), "min_long_side": 960},
         "preprocessing": {"grayscale": True, "resize_max": 960},
     },
     # scenes_real with a convolutional fine level at 1/2 (variant mini_la_half), so that matches refine on a lattice
@@ -116,7 +124,7 @@ confs = {
 }
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
 # fine-tune (on real photographs the base beats the drone-hall specialist: benchmarks/bench_real.py)
-confs["scenes"] = copy.deepcopy(confs["scenes_real"])
+confs["scenes"] = copy.deepcopy(confs["scenes_more_photos"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:
