@@ -16,7 +16,8 @@ synth_drone_bare --output outputs/bench_adapt_bare``): a textureless rendered do
 Every model runs with the registry conf ``--conf`` and its own weights; ``--match-threshold`` overrides the conf's
 coarse confidence threshold (a test-time setting, chosen here and never on the test collections). Scores are kept
 in ``--output/scores/NAME-SET.json`` (``scores/threshold-T/`` with ``--match-threshold T``) and read back on a
-rerun with the same weights and ``--conf`` on the same install; prints one table and writes ``results.md`` and ``results.png``.
+rerun with the same weights and ``--conf`` on the same install; prints one table and writes ``results.md`` and
+``results.png``.
 """
 import argparse
 from pathlib import Path

@@ -29,8 +29,8 @@ from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.models import confs
 from scenes_hloc.viz import plot_bars
 
-DEFAULT_CONFS = ["sift", "scenes", "scenes_real", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat", "xfeat+lighterglue",
-                 "disk+lightglue", "aliked+lightglue"]
+DEFAULT_CONFS = ["sift", "scenes", "scenes_real", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat",
+                 "xfeat+lighterglue", "disk+lightglue", "aliked+lightglue"]
 
 
 def score(folder, name, weights, args):

@@ -6,8 +6,8 @@
 For each pair, keypoints1 of every match are warped into image0 with depth and pose (unoccluded
 ones only) and compared with keypoints0. Rows: the shipped base run at its render size, at twice and
 at three times it (its conf's long side, min_long_side 960), and SIFT; ``--weights`` adds registry confs run with
-the given weights (e.g. ``scenes_half=outputs/pretrain_scenes_half/model.pt``; as in bench_matchers.py). Prints a table of pixel-error
-percentiles.
+the given weights (e.g. ``scenes_half=outputs/pretrain_scenes_half/model.pt``; as in bench_matchers.py). Prints a
+table of pixel-error percentiles.
 """
 import argparse
 from pathlib import Path
@@ -16,7 +16,6 @@ import numpy as np
 from tqdm import tqdm
 
 from bench_matchers import parse_weights
-
 from scenes_hloc.data.depth import depth_path, read_depth, relative_transform
 from scenes_hloc.geometry import warp_points_with_depth
 from scenes_hloc.io.colmap import posed_images, read_model
