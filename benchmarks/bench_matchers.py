@@ -26,7 +26,8 @@ from scenes_hloc.models import confs, get_conf, load_model
 
 
 def build_error(name, weights, device):
-    """Why conf ``name`` cannot run here, or None when it can (builds it once to find out)."""
+    """Why conf ``name`` (a registry name or a conf dict) cannot run here, or None when it can (builds it once to
+    find out)."""
     try:
         load_model(get_conf(name, weights=weights)["model"], device)
     except (ImportError, ValueError, FileNotFoundError, KeyError, RuntimeError) as error:
@@ -54,7 +55,7 @@ class TimedMatching:
 
 
 def run(name, images, model, pairs, weights, device, epi_threshold=5e-4):
-    """evaluate.main of conf ``name`` on a posed collection, and its median seconds of matching per pair."""
+    """evaluate.main of conf ``name`` (a registry name or a conf dict) on a posed collection, and its median seconds of matching per pair."""
     timer = TimedMatching(evaluate.match_image_pair, device)
     evaluate.match_image_pair = timer
     try:

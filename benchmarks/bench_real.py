@@ -14,13 +14,18 @@ collections: no training and no choice of a setting uses them. ``--multiview`` a
 class b) of a pack of real multi-view photographs (``scenes_hloc/data/real_multiview.py``; poses by SIFT SfM, the
 sources' ground truth where they ship one), read in place, in a table of their own with its own mean: the
 collections that settings are chosen on.
+A ``--confs`` entry ``CONF@R`` is the conf matching at a long side of R (its ``preprocessing.resize_max``), and
+``CONF@R:U`` also upsamples images whose long side is below U to U (``model.min_long_side``): the sizes a conf's
+own are chosen from, each a row of its own.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
 ``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights`` on the same install
 (library versions). Prints one table and writes ``results.md``, ``results.json`` and ``results.png`` (AUC@10).
 """
 import argparse
+import copy
 import json
+import re
 import statistics
 from pathlib import Path
 
@@ -43,14 +48,30 @@ def collection(folder, images=None, model=None, pairs=None, scores=None):
             "pairs": pairs or folder / "pairs.txt", "scores": scores or folder / "scores"}
 
 
-def score(posed, name, weights, args):
-    """evaluate's summary of conf ``name`` on a ``collection`` (cached), with time per pair."""
+def sized_conf(entry):
+    """(registry name, conf) of a ``--confs`` entry: ``CONF``, ``CONF@R`` or ``CONF@R:U`` (see the module's doc)."""
+    name, _, size = entry.partition("@")
+    conf = copy.deepcopy(confs[name]) if name in confs else None
+    if conf is None or (size and not re.fullmatch(r"\d+(:\d+)?", size)):
+        raise SystemExit(f"--confs takes CONF, CONF@R or CONF@R:U (R, U: long sides in px) with CONF a registry conf "
+                         f"(scenes-hloc matchers); got '{entry}'")
+    if size:
+        resize_max, _, min_long_side = size.partition(":")
+        conf["preprocessing"]["resize_max"] = int(resize_max)
+        if min_long_side:
+            conf["model"]["min_long_side"] = int(min_long_side)
+    return name, conf
+
+
+def score(posed, entry, conf, weights, args):
+    """evaluate's summary of ``conf`` (the ``--confs`` entry ``entry``) on a ``collection`` (cached), with time per
+    pair."""
     def measure():
-        results, seconds = run(name, posed["images"], posed["model"], posed["pairs"], weights, args.device)
+        results, seconds = run(conf, posed["images"], posed["model"], posed["pairs"], weights, args.device)
         return {**{key: results[key] for key in ("auc@5", "auc@10", "auc@20", "precision", "n_pairs")},
                 "matches": statistics.mean(row["n_matches"] for row in results["pairs"]), "seconds_per_pair": seconds}
-    # the registry conf as well as the weights: a conf's long side changes its scores as much as its weights do
-    return cached_summary(posed["scores"] / f"{name}.json", weights, measure, conf=confs[name])
+    # the conf as well as the weights: a conf's long side changes its scores as much as its weights do
+    return cached_summary(posed["scores"] / f"{entry}.json", weights, measure, conf=conf)
 
 
 def table_lines(title, collections, table, note):
@@ -80,7 +101,8 @@ def main():
     args = parser.parse_args()
     if args.opencv_data is None and args.visp_data is None and args.multiview is None:
         parser.error("give at least one collection's source: --opencv-data, --visp-data and/or --multiview")
-    weights = matcher_setup(args, args.confs)
+    entries = {entry: sized_conf(entry) for entry in args.confs}
+    weights = matcher_setup(args, sorted({name for name, _ in entries.values()}))
     test, validation = {}, {}
     if args.opencv_data is not None:
         test["opencv_stereo"] = collection(stereo_rig.main(args.opencv_data, args.output / "opencv_stereo",
@@ -95,14 +117,14 @@ def main():
     collections = {**validation, **test}
 
     table, skipped = {}, []
-    for name in args.confs:
-        reason = build_error(name, weights.get(name), args.device)
+    for entry, (name, conf) in entries.items():
+        reason = build_error(conf, weights.get(name), args.device)
         if reason is not None:
-            skipped.append(f"skipped {name}: {reason}")
+            skipped.append(f"skipped {entry}: {reason}")
             continue
         # the cache keys on the file the conf runs with: the registry's default may point at another file later
-        resolved = weights.get(name) or confs[name]["model"].get("weights")
-        table[name] = {c: score(posed, name, resolved, args) for c, posed in collections.items()}
+        resolved = weights.get(name) or conf["model"].get("weights")
+        table[entry] = {c: score(posed, entry, conf, resolved, args) for c, posed in collections.items()}
 
     lines = []
     if validation:

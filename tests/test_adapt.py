@@ -47,7 +47,7 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     assert saved["conf"] == "scenes" and saved["selected"] in ("adapted", "base")
     assert saved["supervision"] == "bootstrap" and saved["teacher"]["conf"] == "scenes"
     state, header = read_checkpoint(output / "model.pt")
-    assert header["arch"] == "matchformer" and state
+    assert header["arch"] == models.confs["scenes"]["model"]["name"] and state
     assert set(result["rows"]) == {"base", "bn_only", "adapted"}
     for row in result["rows"].values():
         assert row["agreement"]["n_pairs"] == 3 and row["sfm"]["images"] <= 6 and "auc@10" in row["pose"]
@@ -153,7 +153,7 @@ def test_a_finetune_runs_folder_is_refused_naming_what_adapt_does_not_write(indo
 def test_a_wrong_base_checkpoint_is_refused_before_the_retrieval(indoor_320, tmp_path):
     torch.save({"layer.weight": torch.zeros(2, 2)}, tmp_path / "other.pt")
     output = tmp_path / "out"
-    with pytest.raises(CheckpointError, match=r"other\.pt does not match matchformer"):
+    with pytest.raises(CheckpointError, match=r"other\.pt (does not match|is not XFeat's released)"):
         adapt.main({**SMALL, "base": {"conf": "scenes", "weights": str(tmp_path / "other.pt")}}, indoor_320 / "images",
                    output)
     assert not output.exists()

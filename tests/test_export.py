@@ -61,5 +61,5 @@ def test_an_average_of_shipped_models_loads_as_their_conf(tmp_path):
     key = next(k for k in soup if k.endswith("weight") and not torch.equal(photo[k], real[k]))
     midpoint = (photo[key].float() + real[key].float()) / 2
     assert torch.allclose(soup[key].float(), midpoint, atol=1e-3)
-    matcher = load_model(get_conf("scenes", weights=str(destination))["model"], "cpu")
+    matcher = load_model(get_conf("scenes_photo", weights=str(destination))["model"], "cpu")
     assert matcher.checkpoint_header["meta"]["averaged"] == [str(path) for path in SHIPPED]

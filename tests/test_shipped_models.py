@@ -4,6 +4,7 @@ from pathlib import Path
 import torch
 
 from scenes_hloc.models import PACKAGED_WEIGHTS, confs, load_model
+from scenes_hloc.models import xfeat_loftr
 from scenes_hloc.models.checkpoint import read_checkpoint
 
 
@@ -18,7 +19,7 @@ def test_every_shipped_file_belongs_to_a_conf_and_loads_strictly_into_it():
     assert files and files == set(by_file)
     for name, conf in by_file.values():  # each file once ('scenes' shares its file with the conf it copies)
         matcher = load_model(conf["model"], "cpu")  # strict: a missing or mis-shaped key raises
-        assert matcher.checkpoint_header["arch"] == "matchformer", name
+        assert matcher.checkpoint_header["arch"] == conf["model"]["name"], name
 
 
 def test_the_default_is_a_shipped_general_model_distinct_from_the_demo_fine_tune():
@@ -38,3 +39,16 @@ def test_the_default_is_a_shipped_general_model_distinct_from_the_demo_fine_tune
         trained, _ = read_checkpoint(confs[stage]["model"]["weights"])
         statistics = [k for k in trained if k.endswith(("running_mean", "running_var"))]
         assert statistics and all(torch.equal(trained[k], photo[k]) for k in statistics), stage
+
+
+def test_the_shipped_xfeat_loftr_is_xfeats_release_with_identity_transformer_layers():
+    """scenes_xfeat is XFeat-LoFTR lt4 at its start: it must match exactly as XFeat's dense matching (its
+    transformer layers' output gains at zero) on XFeat's own backbone and refinement."""
+    state, header = read_checkpoint(confs["scenes_xfeat"]["model"]["weights"])
+    assert (header["arch"], header["variant"], header["meta"]["steps"]) == ("xfeat_loftr", "lt4", 0)
+    gains = [k for k in state if k.startswith("loftr_coarse.") and k.endswith("norm2.weight")]
+    assert len(gains) == 8 and all(not state[k].any() for k in gains)
+    released = xfeat_loftr.released_file()
+    if released is not None:  # the peers extra: the file it was made from
+        expected = xfeat_loftr.from_released(torch.load(released, map_location="cpu", weights_only=True))
+        assert expected and all(torch.equal(state[k], v) for k, v in expected.items())

@@ -101,6 +101,15 @@ confs = {
                   "weights": str(PACKAGED_WEIGHTS / "scenes_synth_drone.pt"), "min_long_side": 640},
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
+    # XFeat-LoFTR lt4 at its start (docs/pretrained_default.md): XFeat's released backbone and refinement (Apache-2.0,
+    # see NOTICE) with every transformer layer at the identity, so it matches as XFeat's dense matching with mutual
+    # nearest neighbours, and adapt has the transformer to train; long side 1024 (smaller images upsampled to it),
+    # chosen on the validation scenes
+    "scenes_xfeat": {
+        "model": {"name": "xfeat_loftr", "variant": "lt4", "weights": str(PACKAGED_WEIGHTS / "scenes_xfeat.pt"),
+                  "min_long_side": 1024},
+        "preprocessing": {"grayscale": True, "resize_max": 1024},
+    },
     "sift": {
         "model": {"name": "sift", "max_keypoints": 8192, "ratio_threshold": 0.8},
         "preprocessing": {"grayscale": True, "resize_max": 1600},
@@ -124,8 +133,9 @@ confs = {
     },
 }
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
-# fine-tune (on real photographs the base beats the drone-hall specialist: benchmarks/bench_real.py)
-confs["scenes"] = copy.deepcopy(confs["scenes_more_photos"])
+# fine-tune; scenes_xfeat by the rule set before its runs (mean validation AUC@10 on the real multi-view scenes
+# against scenes_more_photos, docs/pretrained_default.md)
+confs["scenes"] = copy.deepcopy(confs["scenes_xfeat"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:

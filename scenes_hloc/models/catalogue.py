@@ -11,7 +11,7 @@ OWN = {
                      "the rooms and planes of scikit-image's 12 photographs (exact depth)", "shipped"),
     "scenes_real": ("scenes_photo after a real-pairs stage; the default before scenes_more_photos",
                     "the rooms, the planes and ViSP's cube sequence (F from aliked+lightglue, no poses)", "shipped"),
-    "scenes_more_photos": ("the real-pairs stage with more photographs in the planes",
+    "scenes_more_photos": ("the real-pairs stage with more photographs in the planes; the default before scenes_xfeat",
                            "scenes_real's, with 12 nature wallpapers of Debian's mate-backgrounds in the planes",
                            "shipped"),
     "scenes_half": ("scenes_real with a fine level at 1/2 (5x5 window); not shipped: below scenes_real on validation",
@@ -20,6 +20,9 @@ OWN = {
                        "the checkpoint you pass (configs/pretrain_scenes_half_w9.yaml)", "--weights"),
     "scenes_synth_drone": ("scenes_base fine-tuned by the paper demo on one rendered hall: a specialist, long side 640",
                            "the rooms, then the rendered hall synth_drone (SCENES from poses)", "shipped"),
+    "scenes_xfeat": ("XFeat-LoFTR lt4 at its start: XFeat's pretrained features, dense 1/8 matching and refinement, "
+                     "LoFTR's transformer at the identity (what adapt trains), long side 1024",
+                     "XFeat's release (MegaDepth and COCO, its authors); no training here", "shipped"),
     "sift": ("OpenCV SIFT, mutual nearest neighbours and ratio test", "none (hand-crafted)", "none needed"),
     "disk+lightglue": ("peer baseline (the `peers` extra)", "its authors' release", "inside the extra's wheel"),
     "aliked+lightglue": ("peer baseline (the `peers` extra); adapt's stronger --teacher",

@@ -58,10 +58,12 @@ def released_file():
 
 
 # registry confs: XFeat's released file where the wheel is installed (an untrained transformer: XFeat's dense
-# matching), else a checkpoint to pass. Long side 1024, chosen on the validation scenes of the real multi-view pack:
-# the untrained network's mean AUC@10 was 67.1 at 640 and 83.1 at 1024 (docs/pretrained_default.md), for about
-# three times the time a pair
-CONFS = {f"xfeat_loftr_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": released_file()},
+# matching), else a checkpoint to pass. Long side 1024, smaller images upsampled to it: both chosen on the validation
+# scenes of the real multi-view pack, where the untrained network's mean AUC@10 was 67.1 at 640, 83.1 at 1024 and
+# 83.0 with the images brought to 640 and upsampled to 1024 (docs/pretrained_default.md): XFeat's features were
+# trained at the scale of that size, whatever detail the image holds
+CONFS = {f"xfeat_loftr_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": released_file(),
+                                              "min_long_side": 1024},
                                     "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant in VARIANTS}
 

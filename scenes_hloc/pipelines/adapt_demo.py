@@ -13,7 +13,7 @@
    ``results.json`` / ``results.md`` and pictures of one pair's matches, coloured by their true epipolar error.
 
 The learned matcher matches at a long side of ``match_long_side`` here (640, the renders' size), not at its conf's
-(960 for today's default), to keep the time. ``scenes-hloc demo --paper`` is the paper's protocol in miniature
+(1024 for today's default), to keep the time. ``scenes-hloc demo --paper`` is the paper's protocol in miniature
 (``pipelines/demo.py``): every row and ablation, about an hour on a 2-core CPU.
 """
 import contextlib
