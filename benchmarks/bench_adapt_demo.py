@@ -1,9 +1,11 @@
 """``scenes-hloc demo`` over several seeds: does the adapted row beat the base and the BatchNorm-only control on each?
 
-    python benchmarks/bench_adapt_demo.py [--seeds 3] [--split test|val] [--output outputs/bench_adapt_demo]
-                                          [--steps N] [--images N] [--eval-pairs N] [--report]
+    python benchmarks/bench_adapt_demo.py [--seeds 3] [--first-seed 11] [--split test|val]
+                                          [--output outputs/bench_adapt_demo] [--steps N] [--images N]
+                                          [--eval-pairs N] [--lr LR] [--long-side PX]
+                                          [--train-only all|PREFIX ...] [--report]
 
-Seed i is the demo's seed + i (11, 12, 13): each renders its own place (room, trajectories, sensor noise) and
+Seed i is the first seed + i (the demo's 11, 12, 13): each renders its own place (room, trajectories, sensor noise) and
 adapts to it; every run is ``adapt_demo.main(OUTPUT/<settings>_seed-S, overrides)``, i.e. ``scenes-hloc demo
 --seed S --output ...`` (without pictures and SfM unless --report). Choose settings with ``--split val`` (the
 third trajectory); ``--split test`` is the check docs/demo.md reports. Both splits of one seed share its folder
@@ -18,28 +20,40 @@ from scenes_hloc.pipelines import adapt_demo
 
 
 def label(overrides):
-    flat = {"steps": overrides.get("adapt", {}).get("train", {}).get("steps"),
+    train = overrides.get("adapt", {}).get("train", {})
+    flat = {**{k: v for k, v in train.items() if k != "eval_every"},
             **{k: v for k, v in overrides.items() if k not in ("adapt", "split", "report", "seed")}}
-    return "_".join(f"{k}-{v}" for k, v in sorted(flat.items()) if v is not None) or "defaults"
+    flat = {k: "all" if k == "train_only" and v is None else v for k, v in flat.items()}
+    return "_".join(f"{k}-{'+'.join(v) if isinstance(v, list) else v}" for k, v in sorted(flat.items())) or "defaults"
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=adapt_demo.conf["seed"])
     parser.add_argument("--split", choices=["test", "val"], default="test")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_adapt_demo"))
     parser.add_argument("--steps", type=int, help="fine-tuning steps (and the control's)")
     parser.add_argument("--images", type=int, help="images of the user's folder")
     parser.add_argument("--eval-pairs", type=int, help="posed pairs scored")
+    parser.add_argument("--lr", type=float, help="fine-tuning learning rate (default: the base architecture's)")
+    parser.add_argument("--long-side", type=int, help="training input long side")
+    parser.add_argument("--train-only", nargs="+", metavar="PREFIX",
+                        help="parameter-name prefixes that train, or 'all' (default: the base architecture's)")
     parser.add_argument("--report", action="store_true", help="also pictures and SfM")
     args = parser.parse_args()
     overrides = {"split": args.split, "report": args.report,
                  **{k: getattr(args, k) for k in ("images", "eval_pairs") if getattr(args, k) is not None}}
+    train = {k: getattr(args, k) for k in ("lr", "long_side") if getattr(args, k) is not None}
     if args.steps is not None:
-        overrides["adapt"] = {"train": {"steps": args.steps, "eval_every": max(1, args.steps // 2)}}
+        train.update(steps=args.steps, eval_every=max(1, args.steps // 2))
+    if args.train_only is not None:
+        train["train_only"] = None if args.train_only == ["all"] else args.train_only
+    if train:
+        overrides["adapt"] = {"train": train}
     runs = []
     for index in range(args.seeds):
-        seed = adapt_demo.conf["seed"] + index
+        seed = args.first_seed + index
         runs.append(adapt_demo.main(args.output / f"{label(overrides)}_seed-{seed}", {**overrides, "seed": seed}))
 
     keys = adapt_demo.GAIN_KEYS

@@ -267,7 +267,8 @@ def build_parser():
                             "and the steps that fit (a multiple of the guard's evaluation interval) are chosen; "
                             "report.md says how the budget was split")
     group.add_argument("--lr", type=number_argument(minimum=0), metavar="LR",
-                       help=f"learning rate (default {defaults['train']['lr']})")
+                       help="learning rate (default: the base's architecture's, with what it trains: every weight at "
+                            "3e-5; XFeat-LoFTR's coarse transformer alone at 1e-3)")
     group.add_argument("--long-side", type=number_argument(integer=True, minimum=64), metavar="PX",
                        help=f"training input long side (default {defaults['train']['long_side']})")
     group.add_argument("--batchnorm", choices=["frozen", "train"],

@@ -17,9 +17,9 @@ def indoor_320(tmp_path_factory):
 
 @pytest.fixture
 def fast_base(monkeypatch):
-    """The shipped models at the 320x240 renders' size instead of their confs' 960 long side (a ninth of the
-    pixels) for tests of the plumbing around their matches, not of their accuracy."""
-    for name in ("scenes", "scenes_base", "scenes_photo", "scenes_real", "scenes_more_photos"):
+    """The shipped models at the 320x240 renders' size instead of their confs' 960 or 1024 long side (a ninth of
+    the pixels or less) for tests of the plumbing around their matches, not of their accuracy."""
+    for name in ("scenes", "scenes_xfeat", "scenes_base", "scenes_photo", "scenes_real", "scenes_more_photos"):
         monkeypatch.setitem(models.confs[name]["model"], "min_long_side", 320)
 
 

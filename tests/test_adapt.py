@@ -71,6 +71,14 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     base, _ = read_checkpoint(models.confs["scenes"]["model"]["weights"])
     assert all(torch.equal(bn[k].float(), base[k].float()) for k in base if k.endswith("weight"))
     assert any(not torch.equal(bn[k].float(), base[k].float()) for k in base if k.endswith("running_mean"))
+    # the student trained what the base's architecture fine-tunes (recorded resolved), and nothing else
+    fine_tuned = models.architecture(header["arch"]).ADAPT
+    assert {k: json.loads((output / "adapt-config.json").read_text())["conf"]["train"][k]
+            for k in ("lr", "train_only")} == fine_tuned
+    student, _ = read_checkpoint(output / "runs" / "adapted" / "last.pt")
+    moved = {k for k in base if k.endswith("weight") and not torch.equal(student[k].float(), base[k].float())}
+    trains = fine_tuned["train_only"] or [""]
+    assert moved and all(k.startswith(tuple(trains)) for k in moved)
 
     # rerunning the command resumes (here: finds everything done); another setting is refused, naming it
     written = (output / "model.pt").stat().st_mtime_ns
@@ -83,8 +91,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     adapt.main(iterative, images, output, **posed)
     assert len(json.loads(pose_file.read_text())["pairs"]) == 3
     assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written
-    with pytest.raises(ConfigError, match=r"adapt-config\.json.*train\.lr: 3e-05 -> 0\.001"):
-        adapt.main({**iterative, "train": {**SMALL["train"], "lr": 1e-3}}, images, output)
+    with pytest.raises(ConfigError, match=rf"adapt-config\.json.*train\.lr: {fine_tuned['lr']!r} -> 0\.0123"):
+        adapt.main({**iterative, "train": {**SMALL["train"], "lr": 0.0123}}, images, output)
     # a folder from before guard.score was scored by inliers: the new default is a change, refused
     del older["conf"]["guard"]["score"]
     recorded.write_text(json.dumps(older))
@@ -133,6 +141,8 @@ def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_
         adapt.main(SMALL, images, tmp_path / "out-eval", eval_model=indoor_320 / "sparse")
     with pytest.raises(ConfigError, match=r"'guard\.score' must be one of \[.*'fit_uncertainty_px'\], got 'auc@10'"):
         adapt.main({**SMALL, "guard": {"score": "auc@10"}}, images, tmp_path / "out-score")
+    with pytest.raises(ConfigError, match=r"'train\.train_only' must be 'architecture'.*prefixes, got 'backbone'"):
+        adapt.main({**SMALL, "train": {**SMALL["train"], "train_only": "backbone"}}, images, tmp_path / "out-parts")
     # the command line: one line naming the problem, exit status 1
     assert cli_main(["adapt", "--images", str(few), "--output", str(tmp_path / "cli")]) == 1
     assert "holds 3 images" in capsys.readouterr().err

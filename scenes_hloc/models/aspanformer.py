@@ -26,10 +26,11 @@ from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .loftr_transformer import LocalFeatureTransformer
 from .resnet_fpn import PositionEncodingSine, ResNetFPN_8_2
-from .wrapper import DetectorFreeMatcher, LoFTRFamilyNetwork
+from .wrapper import ADAPT_END_TO_END, DetectorFreeMatcher, LoFTRFamilyNetwork
 
 ARCH = "aspanformer"
 FAMILY = "ASpanFormer"
+ADAPT = ADAPT_END_TO_END  # adapt fine-tunes every weight
 DRIVE_HINT = "weights_aspanformer.tar (Google-Drive link in the ml-aspanformer README, github.com/apple/ml-aspanformer)"
 SIZE_MULTIPLE = 32
 COARSE_STRIDE = LoFTRFamilyNetwork.coarse_stride
@@ -44,6 +45,7 @@ VARIANTS = {
                 "test_res": [1152, 1152], "border_rm": 2},
 }
 # registry confs (weights: pass the official file or a fine-tuned checkpoint)
+
 CONFS = {f"aspanformer_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
                                     "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant in VARIANTS}

@@ -21,10 +21,11 @@ from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .loftr_transformer import LocalFeatureTransformer
 from .resnet_fpn import PositionEncodingSine, ResNetFPN_8_2
-from .wrapper import FitEachMatcher, LoFTRFamilyNetwork, official_weights_message
+from .wrapper import ADAPT_END_TO_END, FitEachMatcher, LoFTRFamilyNetwork, official_weights_message
 
 ARCH = "loftr"
 FAMILY = "LoFTR"
+ADAPT = ADAPT_END_TO_END  # adapt fine-tunes every weight
 HINT = "the Google-Drive folder linked in the LoFTR README (github.com/zju3dv/LoFTR), or kornia's copy of it"
 # the released models are saved without the position encoding's buffer; some copies carry it (not a weight)
 IGNORED_KEYS = ("pos_encoding.pe",)
@@ -35,6 +36,7 @@ VARIANTS = {
     "indoor_new": {"file": "indoor_ds_new.ckpt", "original_encoding": False, "train_coarse_percent": 0.2},
 }
 # registry confs, hloc's ``loftr`` semantics (long side 1024, coarse threshold 0.2)
+
 CONFS = {f"loftr_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
                               "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant in VARIANTS}

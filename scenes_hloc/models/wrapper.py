@@ -1,11 +1,12 @@
 """The contract every detector-free architecture follows, and what its wrappers share.
 
-An architecture module (``matchformer``, ``aspanformer``, ``loftr``; listed once in ``scenes_hloc.models``)
-exports ``ARCH`` (its model name), ``FAMILY`` (its display name), ``VARIANTS``, ``CONFS`` (its registry confs),
+An architecture module (``matchformer``, ``aspanformer``, ``loftr``, ``xfeat_loftr``; listed once in
+``scenes_hloc.models``) exports ``ARCH`` (its model name), ``FAMILY`` (its display name), ``VARIANTS``, ``CONFS`` (its registry confs),
 ``build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None, **options)`` ->
-(network, checkpoint header) and ``missing_weights_message(variant)``, and a ``Matcher`` subclass of
-``DetectorFreeMatcher``. Its network subclasses ``LoFTRFamilyNetwork``: the losses read what they need from
-it (coarse stride, fine window and reach, an optional extra loss) instead of knowing its internals.
+(network, checkpoint header), ``missing_weights_message(variant)``, ``ADAPT`` (what ``adapt`` fine-tunes:
+``ADAPT_END_TO_END`` below, or its own) and a ``Matcher`` subclass of ``DetectorFreeMatcher``. Its network
+subclasses ``LoFTRFamilyNetwork``: the losses read what they need from it (coarse stride, fine window and reach, an
+optional extra loss) instead of knowing its internals.
 """
 import contextlib
 import functools
@@ -19,6 +20,9 @@ from ..config import merge
 from .checkpoint import CheckpointError
 
 PRECISIONS = ("fp32", "bf16")  # exact (the official math) / fast (bfloat16 autocast)
+# what ``adapt`` fine-tunes of a network trained end to end (its train.lr / train.train_only "architecture"):
+# every weight (train_only None, else parameter-name prefixes) at the small lr of the paper's fine-tuning
+ADAPT_END_TO_END = {"train_only": None, "lr": 3e-5}
 
 
 def check_conf(conf, family, variants, missing_weights_message):

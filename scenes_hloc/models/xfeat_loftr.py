@@ -45,6 +45,11 @@ VARIANTS = {
 # pair of the castle facade was 0.51 and a test pair of scikit-image's astronaut passed no match over the 0.2
 # threshold; at 40 the castle pair's best is 0.98 with 1,695 matches (docs/pretrained_default.md)
 INITIAL_TEMPERATURE = 40.0
+# what adapt fine-tunes: the coarse transformer and the temperature, the parts trained here, at a learning rate that
+# moves the transformer's zero output gains in a hundred steps (Adam moves a weight by about lr a step); XFeat's
+# released backbone and refinement stay as released. Fine-tuning every weight at 3e-5 instead moved the held-out
+# median epipolar error of the demo's hall from 0.8 to 2.0 px in 50 steps (docs/demo.md)
+ADAPT = {"train_only": ["loftr_coarse.", "coarse_matching."], "lr": 1e-3}
 
 
 def released_file():

@@ -54,8 +54,9 @@ from ..io.colmap import posed_images, read_model
 from ..io.pairs import parse_pairs, unique_unordered, unwritable_names, write_pairs
 from ..io.supervision import read_supervision, write_supervision
 from ..matching import match_image_pair, read_image
-from ..models import get_conf, is_sparse_trainable, load_model
+from ..models import ARCHITECTURES, architecture, get_conf, is_sparse_trainable, load_model
 from ..models.checkpoint import read_checkpoint, save_checkpoint
+from ..models.wrapper import ADAPT_END_TO_END
 from ..training import bootstrap, distributed, trainer
 from ..viz import plot_matches
 
@@ -76,6 +77,8 @@ WARMUP_STEPS, TIMED_STEPS = 1, 3
 MAPPING_S = 15.0
 RESERVE = 0.1
 
+ARCHITECTURE = "architecture"  # a train key the base's architecture decides (resolve)
+
 confs = {
     "default": {
         "base": {"conf": "scenes", "weights": None},  # the package's default; weights None: the conf's own
@@ -86,7 +89,11 @@ confs = {
         "bootstrap": {"min_matches": 100, "min_inliers": 20, "ransac_threshold": 2.0},  # px at a long side of 640
         "rounds": 1,  # > 1: iterative bootstrapping, F re-estimated by the student at each round
         # minutes: a time budget for the whole run (None: train.steps); the steps follow from measured step times
-        "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": 3e-5, "lambda": 0.5,
+        # lr, train_only "architecture": what the base's architecture fine-tunes (its module's ADAPT: every weight
+        # at 3e-5 for the networks trained end to end; XFeat-LoFTR's transformer alone at 1e-3); train_only: None
+        # (every weight) or parameter-name prefixes
+        "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": ARCHITECTURE, "train_only": ARCHITECTURE,
+                  "lambda": 0.5,
                   "batchnorm": "frozen", "eval_every": 100, "seed": 0, "minutes": None,
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
@@ -98,7 +105,8 @@ confs = {
 }
 
 # what a folder did for a key that its record lacks (added since): the default, except where the default changed
-RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"}}, "adapt record defaults")
+RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"}, "train": {"train_only": None}},
+                                  "adapt record defaults")
 
 
 def list_collection(image_dir):
@@ -192,7 +200,9 @@ def finetune_config(conf, output, image_dir, image_size, update):
         "loss": {"lambda": train["lambda"], "coarse_loss": "bce"},
         "optim": {"lr": train["lr"], "weight_decay": 0.01, "batch_size": train["batch_size"], "steps": train["steps"],
                   "warmup_steps": min(20, train["steps"] // 5), "grad_clip": 0.5, "precision": "bf16",
-                  "update": update, "batchnorm": train["batchnorm"]},
+                  "update": update, "batchnorm": train["batchnorm"],
+                  # the control re-estimates every BatchNorm layer's statistics: no part of it is frozen
+                  "train_only": train["train_only"] if update == "weights" else None},
         "schedule": {"checkpoint_every": train["eval_every"], "log_every": 10, "eval_every": 0},
         "bootstrap": conf["bootstrap"],
     }
@@ -539,6 +549,11 @@ def resolve(conf, teacher_conf, model):
         conf["base"]["weights"] = str(Path(conf["base"]["weights"]).resolve())
     if teacher_conf is None or teacher_conf.get("conf") is None:
         conf["teacher"].update(conf["base"])
+    model_name = get_conf(conf["base"]["conf"])["model"]["name"]
+    fine_tuned = architecture(model_name).ADAPT if model_name in ARCHITECTURES else ADAPT_END_TO_END
+    for key in ("lr", "train_only"):
+        if conf["train"][key] == ARCHITECTURE:
+            conf["train"][key] = copy.deepcopy(fine_tuned[key])
     conf["supervision"] = "pose" if model is not None else "bootstrap"
     if conf["train"]["loss"] == "distill" and (model is not None or sparse):
         raise config_io.ConfigError(
@@ -569,6 +584,14 @@ def check(conf, source="adapt conf"):
     number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
     number(conf["teacher"]["long_side"], "teacher.long_side", source, integer=True, minimum=64)
     number(conf["train"]["eval_every"], "train.eval_every", source, integer=True, minimum=1)
+    if conf["train"]["lr"] != ARCHITECTURE:
+        number(conf["train"]["lr"], "train.lr", source, minimum=0)
+    train_only = conf["train"]["train_only"]
+    prefixes = isinstance(train_only, list) and train_only and all(isinstance(p, str) and p for p in train_only)
+    if train_only not in (ARCHITECTURE, None) and not prefixes:
+        raise config_io.ConfigError(f"{source}: 'train.train_only' must be '{ARCHITECTURE}' (what the base's "
+                                    "architecture fine-tunes), null (every weight) or a list of parameter-name "
+                                    f"prefixes, got {train_only!r}.")
     if conf["train"]["minutes"] is not None:
         number(conf["train"]["minutes"], "train.minutes", source, above=0)
     if conf["train"]["loss"] not in SUPERVISIONS:
@@ -776,6 +799,9 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
     teacher = teacher_text(conf, rows, selected, run["source"])
     budget = f"{budget_text(run['budget'], conf)}\n\n" if run.get("budget") else ""
     frozen = f"BatchNorm {conf['train']['batchnorm']}" if "bn_only" in rows else "the detector frozen"
+    parts = conf["train"]["train_only"]
+    trained = ("LightGlue" if "bn_only" not in rows else "every weight" if parts is None
+               else "only " + ", ".join(f"{prefix}*" for prefix in parts)) + f" at lr {conf['train']['lr']:g}"
     control = "; bn_only = the same steps with BatchNorm statistics only (no weight update)" if "bn_only" in rows else ""
     rounds, every = "", round_length(conf)
     if every:
@@ -784,7 +810,7 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
     markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
                 f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
                 f"{source}: F for {len(reference['train'])} of {len(parse_pairs(files['train']))} training pairs; "
-                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}{rounds}, {frozen}, "
+                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}{rounds}, {trained}, {frozen}, "
                 f"{LOSS_NAMES[conf['train']['loss']]}.\n\n{budget}{verdict}\n\n"
                 f"Held-out pairs ({len(holdout)}) scored against their F (inliers within "
                 f"{conf['guard']['threshold']:.2f} px; the guard's score: {conf['guard']['score']}); SfM of their "
