@@ -212,8 +212,10 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
     saved = json.loads((output / "adapted.json").read_text())
     assert saved["selected"] in ("adapted", "base") and (output / "model.pt").exists()
     train_pairs = parse_pairs(output / "pairs-train.txt")
-    supervised = read_supervision(output / "supervision-train.h5")
-    assert len(supervised) == len({frozenset(p) for p in train_pairs}) > 4 and not list(output.glob("*.rank*"))
+    # every pair recorded once, accepted or rejected (rank shards merged), and enough of them accepted to train on
+    recorded = read_supervision(output / "supervision-train.h5", accepted_only=False)
+    assert {frozenset(p) for p in recorded} == {frozenset(p) for p in train_pairs} and len(recorded) > 4
+    assert len(read_supervision(output / "supervision-train.h5")) > 4 and not list(output.glob("*.rank*"))
     checkpoints = [json.loads(line) for line in (output / "runs" / "adapted" / "log.jsonl").read_text().splitlines()]
     checkpoints = [r for r in checkpoints if r["kind"] == "checkpoint"]
     assert checkpoints and all(r["world_size"] == 2 and r["ranks_in_sync"] for r in checkpoints)

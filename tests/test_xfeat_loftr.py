@@ -65,6 +65,7 @@ def test_untrained_transformer_is_xfeats_dense_matching(shifted_pair):
 def test_shift_is_recovered_to_a_pixel_in_original_pixels(shifted_pair):
     conf = get_conf("xfeat_loftr_lt4", weights=str(RELEASED))
     conf["preprocessing"]["resize_max"] = 640
+    conf["model"]["min_long_side"] = None  # matched at 640, not upsampled to the conf's 1024
     model = load_model(conf["model"], "cpu")
     # twice the size, matched at 640: the wrapper's scaling back by 2 is part of what is checked
     pair = [cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC) for image in shifted_pair]
