@@ -93,8 +93,7 @@ confs = {
         # at 3e-5 for the networks trained end to end; XFeat-LoFTR's transformer alone at 1e-3); train_only: None
         # (every weight) or parameter-name prefixes
         "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": ARCHITECTURE, "train_only": ARCHITECTURE,
-                  "lambda": 0.5,
-                  "batchnorm": "frozen", "eval_every": 100, "seed": 0, "minutes": None,
+                  "lambda": 0.5, "batchnorm": "frozen", "eval_every": 100, "seed": 0, "minutes": None,
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
         # candidate's F-fit uncertainty (median error over the root of the inliers: counts and precision on one
