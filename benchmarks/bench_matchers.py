@@ -55,7 +55,8 @@ class TimedMatching:
 
 
 def run(name, images, model, pairs, weights, device, epi_threshold=5e-4):
-    """evaluate.main of conf ``name`` (a registry name or a conf dict) on a posed collection, and its median seconds of matching per pair."""
+    """evaluate.main of conf ``name`` (a registry name or a conf dict) on a posed collection, and its median seconds
+    of matching per pair."""
     timer = TimedMatching(evaluate.match_image_pair, device)
     evaluate.match_image_pair = timer
     try:

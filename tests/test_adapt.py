@@ -1,6 +1,7 @@
 """``adapt``: one command from a folder of images to an adapted matcher, its guard, control and report."""
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -91,7 +92,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     adapt.main(iterative, images, output, **posed)
     assert len(json.loads(pose_file.read_text())["pairs"]) == 3
     assert (output / "runs" / "adapted" / "best.pt").exists() and (output / "model.pt").stat().st_mtime_ns >= written
-    with pytest.raises(ConfigError, match=rf"adapt-config\.json.*train\.lr: {fine_tuned['lr']!r} -> 0\.0123"):
+    recorded_lr = re.escape(repr(fine_tuned["lr"]))
+    with pytest.raises(ConfigError, match=rf"adapt-config\.json.*train\.lr: {recorded_lr} -> 0\.0123"):
         adapt.main({**iterative, "train": {**SMALL["train"], "lr": 0.0123}}, images, output)
     # a folder from before guard.score was scored by inliers: the new default is a change, refused
     del older["conf"]["guard"]["score"]

@@ -101,15 +101,6 @@ confs = {
                   "weights": str(PACKAGED_WEIGHTS / "scenes_synth_drone.pt"), "min_long_side": 640},
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
-    # XFeat-LoFTR lt4 at its start (docs/pretrained_default.md): XFeat's released backbone and refinement (Apache-2.0,
-    # see NOTICE) with every transformer layer at the identity, so it matches as XFeat's dense matching with mutual
-    # nearest neighbours, and adapt has the transformer to train; long side 1024 (smaller images upsampled to it),
-    # chosen on the validation scenes
-    "scenes_xfeat": {
-        "model": {"name": "xfeat_loftr", "variant": "lt4", "weights": str(PACKAGED_WEIGHTS / "scenes_xfeat.pt"),
-                  "min_long_side": 1024},
-        "preprocessing": {"grayscale": True, "resize_max": 1024},
-    },
     "sift": {
         "model": {"name": "sift", "max_keypoints": 8192, "ratio_threshold": 0.8},
         "preprocessing": {"grayscale": True, "resize_max": 1600},
@@ -132,6 +123,12 @@ confs = {
         "preprocessing": {"grayscale": True, "resize_max": 640},
     },
 }
+# XFeat-LoFTR lt4 at its start (docs/pretrained_default.md): XFeat's released backbone and refinement (Apache-2.0,
+# see NOTICE) with every transformer layer at the identity, so it matches as XFeat's dense matching with mutual
+# nearest neighbours, and adapt has the transformer to train; the architecture's registry conf (long side 1024,
+# smaller images upsampled to it, chosen on the validation scenes) with the shipped checkpoint
+confs["scenes_xfeat"] = copy.deepcopy(architecture("xfeat_loftr").CONFS["xfeat_loftr_lt4"])
+confs["scenes_xfeat"]["model"]["weights"] = str(PACKAGED_WEIGHTS / "scenes_xfeat.pt")
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
 # fine-tune; scenes_xfeat by the rule set before its runs (mean validation AUC@10 on the real multi-view scenes
 # against scenes_more_photos, docs/pretrained_default.md)

@@ -45,7 +45,6 @@ VARIANTS = {
                 "test_res": [1152, 1152], "border_rm": 2},
 }
 # registry confs (weights: pass the official file or a fine-tuned checkpoint)
-
 CONFS = {f"aspanformer_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
                                     "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant in VARIANTS}

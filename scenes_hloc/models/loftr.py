@@ -36,7 +36,6 @@ VARIANTS = {
     "indoor_new": {"file": "indoor_ds_new.ckpt", "original_encoding": False, "train_coarse_percent": 0.2},
 }
 # registry confs, hloc's ``loftr`` semantics (long side 1024, coarse threshold 0.2)
-
 CONFS = {f"loftr_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
                               "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant in VARIANTS}

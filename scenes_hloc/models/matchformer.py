@@ -24,8 +24,8 @@ from .coarse_matching import CoarseMatching
 from .fine_matching import FineMatching
 from .fine_preprocess import FinePreprocess
 from .matchformer_backbone import MatchFormerBackbone
-from .wrapper import (ADAPT_END_TO_END, DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple, official_weights_message,
-                      pad_to)
+from .wrapper import (ADAPT_END_TO_END, DetectorFreeMatcher, LoFTRFamilyNetwork, fit_to_multiple,
+                      official_weights_message, pad_to)
 
 ARCH = "matchformer"
 FAMILY = "MatchFormer"
@@ -55,7 +55,6 @@ VARIANTS["mini_la_half_w9"] = {**VARIANTS["mini_la_half"], "window_size": 9}
 EXTENSION_KEYS = ("backbone.layer0",)
 OFFICIAL_EMBED_DIMS = [128, 192, 256, 512]
 # registry confs of the official variants (weights: pass the official file or a fine-tuned checkpoint)
-
 CONFS = {f"matchformer_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": None},
                                     "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant, spec in VARIANTS.items() if spec["file"]}

@@ -1,10 +1,10 @@
 """The contract every detector-free architecture follows, and what its wrappers share.
 
 An architecture module (``matchformer``, ``aspanformer``, ``loftr``, ``xfeat_loftr``; listed once in
-``scenes_hloc.models``) exports ``ARCH`` (its model name), ``FAMILY`` (its display name), ``VARIANTS``, ``CONFS`` (its registry confs),
-``build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None, **options)`` ->
-(network, checkpoint header), ``missing_weights_message(variant)``, ``ADAPT`` (what ``adapt`` fine-tunes:
-``ADAPT_END_TO_END`` below, or its own) and a ``Matcher`` subclass of ``DetectorFreeMatcher``. Its network
+``scenes_hloc.models``) exports ``ARCH`` (its model name), ``FAMILY`` (its display name), ``VARIANTS``, ``CONFS``
+(its registry confs), ``build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None,
+**options)`` -> (network, checkpoint header), ``missing_weights_message(variant)``, ``ADAPT`` (what ``adapt``
+fine-tunes: ``ADAPT_END_TO_END`` below, or its own) and a ``Matcher`` subclass of ``DetectorFreeMatcher``. Its network
 subclasses ``LoFTRFamilyNetwork``: the losses read what they need from it (coarse stride, fine window and reach, an
 optional extra loss) instead of knowing its internals.
 """
