@@ -7,7 +7,7 @@ or a grid of settings over the scenes of the real multi-view pack and over seeds
                                      [--long-side PX] [--rounds R]
     python benchmarks/bench_adapt.py --multiview DIR [--licence-class a|b|all] [--scenes NAME ...]
                                      [--output outputs/bench_adapt_multiview] [--train-seeds 0 1 2]
-                                     [--long-side 320 480 640] [--steps 200 400] [--lr 3e-5 1e-4]
+                                     [--long-side 320 480 640] [--crop 320] [--steps 200 400] [--lr 3e-5 1e-4]
                                      [--batchnorm frozen train] [--loss epipolar distill] [--rounds 1 3]
                                      [--teacher base aliked+lightglue] [--teacher-long-side 640 960]
                                      [--minutes N] [--eval-every N] [--eval-pairs N]
@@ -48,7 +48,8 @@ from scenes_hloc.io.pairs import parse_pairs, write_pairs
 from scenes_hloc.pipelines import adapt, demo
 
 # grid axes: option destination -> (where the value goes in adapt's conf, its label in folder names)
-AXES = {"long_side": (("train", "long_side"), "long_side"), "steps": (("train", "steps"), "steps"),
+AXES = {"long_side": (("train", "long_side"), "long_side"), "crop": (("train", "crop"), "crop"),
+        "steps": (("train", "steps"), "steps"),
         "lr": (("train", "lr"), "lr"), "batchnorm": (("train", "batchnorm"), "batchnorm"),
         "loss": (("train", "loss"), "loss"), "rounds": (("rounds",), "rounds"),
         "teacher": (("teacher", "conf"), "teacher"), "teacher_long_side": (("teacher", "long_side"), "teacher_ls")}
@@ -65,11 +66,11 @@ def settings(args):
             if name == "teacher" and value == "base":  # bootstrapping from the base itself: the default
                 continue
             path, label = AXES[name]
+            labels[label] = value
             section = overrides
             for key in path[:-1]:
                 section = section.setdefault(key, {})
-            section[path[-1]] = value
-            labels[label] = value
+            section[path[-1]] = None if name == "crop" and value == 0 else value  # crop 0: the whole images
         if args.base is not None:
             overrides["base"], labels["base"] = {"conf": args.base}, args.base
         for key in ("minutes", "eval_every"):
@@ -106,12 +107,17 @@ def run_scene(scene, label, overrides, seed, args):
     """One adapt run of the grid (read back from its result.json where an earlier call finished it)."""
     folder = args.output / scene["name"] / label / f"seed-{seed}"
     cache = folder / "result.json"
-    if cache.exists():
+    conf = {**overrides, "train": {**overrides.get("train", {}), "seed": seed}}
+    if cache.exists():  # made with today's defaults, or refused naming what changed (a default since, say)
+        recorded = json.loads((folder / "adapt" / "adapt-config.json").read_text())["conf"]
+        current = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], conf, "grid setting"),
+                                conf.get("teacher"), None)
+        adapt.config_io.check_unchanged(recorded, json.loads(json.dumps(current)), str(cache),
+                                        defaults=adapt.RECORD_DEFAULTS)
         return json.loads(cache.read_text())
     folder.mkdir(parents=True, exist_ok=True)
     pairs = parse_pairs(scene["pairs"])
     eval_pairs = write_pairs(folder / "eval-pairs.txt", pairs[:args.eval_pairs] if args.eval_pairs else pairs)
-    conf = {**overrides, "train": {**overrides.get("train", {}), "seed": seed}}
     start = time.perf_counter()
     result = adapt.main(conf, scene["images"], folder / "adapt", eval_model=scene["model"], eval_pairs=eval_pairs)
     summary = run_summary(result, time.perf_counter() - start)
@@ -250,6 +256,8 @@ def main():
     parser.add_argument("--batchnorm", choices=["frozen", "train"], nargs="+")
     parser.add_argument("--loss", choices=["epipolar", "distill"], nargs="+")
     parser.add_argument("--long-side", type=int, nargs="+", help="training long sides (px)")
+    parser.add_argument("--crop", type=int, nargs="+", help="training windows (px, square) of the images at the "
+                                                             "long side; 0: the whole images")
     parser.add_argument("--rounds", type=int, nargs="+", help="bootstrapping rounds (F re-estimated by the student)")
     parser.add_argument("--minutes", type=float, help="adapt's time budget instead of --steps")
     parser.add_argument("--eval-every", type=int, help="the guard's interval (default adapt's)")

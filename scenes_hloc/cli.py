@@ -87,12 +87,14 @@ def _adapt(args):
                   "sequential": args.sequential},
         "holdout": args.holdout, "rounds": args.rounds, "bn_only": args.bn_only,
         "bootstrap": {"min_matches": args.min_matches, "min_inliers": args.min_inliers},
-        "train": {"steps": args.steps, "lr": args.lr, "long_side": args.long_side, "batchnorm": args.batchnorm,
-                  "seed": args.seed, "loss": args.loss, "minutes": args.minutes},
+        "train": {"steps": args.steps, "lr": args.lr, "long_side": args.long_side, "crop": args.crop,
+                  "batchnorm": args.batchnorm, "seed": args.seed, "loss": args.loss, "minutes": args.minutes},
         "guard": {"score": args.guard_score},
     }
     conf = {section: ({k: v for k, v in values.items() if v is not None} if isinstance(values, dict) else values)
             for section, values in options.items() if values is not None}
+    if args.crop == 0:  # the whole images
+        conf["train"]["crop"] = None
     adapted = adapt.main({k: v for k, v in conf.items() if v != {}}, args.images, args.output, pairs=args.pairs,
                          model=args.model, eval_model=args.eval_model, eval_pairs=args.eval_pairs, device=args.device)
     print(f"Adapted model: scenes-hloc evaluate --conf {adapted['conf']} --weights {adapted['weights']} ...")
@@ -270,7 +272,10 @@ def build_parser():
                        help="learning rate (default: the base's architecture's, with what it trains: every weight at "
                             "3e-5; XFeat-LoFTR's coarse transformer alone at 1e-3)")
     group.add_argument("--long-side", type=number_argument(integer=True, minimum=64), metavar="PX",
-                       help=f"training input long side (default {defaults['train']['long_side']})")
+                       help="long side the training images are brought to (default: the one the base matches at)")
+    group.add_argument("--crop", type=number_argument(integer=True, minimum=0), metavar="PX",
+                       help="train on PX x PX windows of those images, both on one teacher match: the matching scale "
+                            f"for the cost of a window (default {defaults['train']['crop']}; 0: the whole images)")
     group.add_argument("--batchnorm", choices=["frozen", "train"],
                        help=f"BatchNorm statistics while training weights (default {defaults['train']['batchnorm']})")
     group.add_argument("--loss", choices=["epipolar", "distill"],

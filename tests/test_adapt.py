@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(not Path(models.confs["scenes"]["model"]["weight
 # run), small pair thresholds, two steps, 3 held-out pairs scored
 SMALL = {"pairs": {"num_matched": 3, "sequential": 2}, "holdout": 0.25, "teacher": {"long_side": 160},
          "bootstrap": {"min_matches": 10, "min_inliers": 8},
-         "train": {"steps": 2, "eval_every": 1, "long_side": 160}, "guard": {"max_pairs": 3}}
+         "train": {"steps": 2, "eval_every": 1, "long_side": 160, "crop": 96}, "guard": {"max_pairs": 3}}
 
 
 def _images(collection, tmp_path):
@@ -65,7 +65,8 @@ def test_adapt_writes_a_usable_model_its_guard_control_and_report(indoor_320, tm
     held = result["rows"]["adapted"]["agreement"]  # both of the guard's candidate precision scores are shown
     assert f"| {held['median_error_px']:.3f} | {held['fit_uncertainty_px']:.4f} |" in report
     assert "pairs among training images (2) | AUC@10, pairs with a held-out image (1) |" in report
-    assert "2 steps at 160x128 in 2 rounds (F re-estimated by the student at step 1)" in report
+    assert "2 steps at 96x96 windows of the images at 160x128 in 2 rounds (F re-estimated by the student at step 1)" \
+        in report
     assert (output / "matches_base.png").stat().st_size > 1000 and (output / "matches_adapted.png").exists()
     # the control moved BatchNorm statistics only
     bn, _ = read_checkpoint(output / "runs" / "bn_only" / "model.pt")
@@ -188,7 +189,7 @@ def test_bn_only_from_the_command_line(indoor_320, tmp_path, fast_base, capsys):
     images, output = _images(indoor_320, tmp_path), tmp_path / "bn"
     code = cli_main(["adapt", "--images", str(images), "--output", str(output), "--bn-only", "--num-matched", "3",
                      "--sequential", "2", "--holdout", "0.25", "--min-matches", "10", "--min-inliers", "8",
-                     "--teacher-long-side", "160", "--steps", "2", "--long-side", "160"])
+                     "--teacher-long-side", "160", "--steps", "2", "--long-side", "160", "--crop", "96"])
     assert code == 0, capsys.readouterr().err
     saved = json.loads((output / "adapted.json").read_text())
     assert set(saved["rows"]) == {"base", "bn_only"} and saved["selected"] in ("bn_only", "base")
@@ -251,7 +252,8 @@ def test_distill_trains_on_the_teachers_matches_and_refuses_what_has_none(indoor
     write_pairs(output / "pairs-train.txt", parse_pairs(indoor_320 / "pairs-train.txt")[:4])
     bootstrap.main({"min_matches": 10, "min_inliers": 8, "ransac_threshold": 1.0}, get_conf("sift"),
                    indoor_320 / "images", output / "pairs-train.txt", output / "supervision-train.h5")
-    conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"train": {"loss": "distill"}}), None, None)
+    conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"train": {"loss": "distill", "crop": 96}}),
+                         None, None)
     for update in ("weights", "batchnorm"):
         config = trainer.load_config(adapt.finetune_config(conf, output, indoor_320 / "images", [160, 128], update))
         (dataset,) = trainer.build_datasets(config)
@@ -334,7 +336,8 @@ def test_minutes_time_real_steps_record_the_choice_and_a_rerun_keeps_it(indoor_3
     """The timing runs real steps and a real guard evaluation; the seconds it found are then replaced by large
     ones (15000 s a step), so that the chosen steps do not depend on this machine's load: of --minutes 1000, after
     whatever the pairs and the supervision took, 2 steps fit (eval_every 2). With a teacher other than the base
-    (sift), the report carries its row and its line."""
+    (sift), the report carries its row and its line. The steps train on windows (timed as they train), and a
+    window larger than the images is refused before the folder records anything."""
     images, output = _images(indoor_320, tmp_path), tmp_path / "budget"
     real, calls = adapt.measure_costs, []
 
@@ -346,7 +349,12 @@ def test_minutes_time_real_steps_record_the_choice_and_a_rerun_keeps_it(indoor_3
 
     monkeypatch.setattr(adapt, "measure_costs", measure)
     train = {k: v for k, v in SMALL["train"].items() if k != "steps"}
-    budgeted = {**SMALL, "teacher": {"conf": "sift", "long_side": 320}, "train": {**train, "eval_every": 2}}
+    budgeted = {**SMALL, "teacher": {"conf": "sift", "long_side": 320},
+                "train": {**train, "eval_every": 2}}
+    with pytest.raises(ConfigError, match=r"'train\.crop' 160 does not fit the images of .* at a long side of 160 "
+                                          r"\(160x128\)"):
+        adapt.main({**budgeted, "train": {**budgeted["train"], "crop": 160, "minutes": 100}}, images, output)
+    assert not (output / "adapt-config.json").exists()
     with pytest.raises(ValueError, match=r"--minutes 100 is too little for these images: .* about 600\.0 min at "
                                          r"18000\.50 s per step .* Give at least --minutes 6\d\d(\.\d)? "):
         adapt.main({**budgeted, "train": {**budgeted["train"], "minutes": 100}}, images, output)
@@ -361,11 +369,13 @@ def test_minutes_time_real_steps_record_the_choice_and_a_rerun_keeps_it(indoor_3
     left = plan["budget_s"] - plan["spent_s"] - sum(v for k, v in plan["allowance"].items() if k != "reserve_s")
     assert plan["fits_steps"] == int(left * (1 - adapt.RESERVE) // plan["per_step_s"]) and plan["spent_s"] > 0
     for run in ("adapted", "bn_only"):  # the same-steps control
-        assert json.loads((output / "runs" / run / "config.json").read_text())["optim"]["steps"] == 2
+        recorded = json.loads((output / "runs" / run / "config.json").read_text())
+        assert recorded["optim"]["steps"] == 2 and recorded["data"]["crop"] == [96, 96]
     report = (output / "report.md").read_text()
     assert "Time budget: --minutes 1000 (60000 s) for the whole run." in report
     assert "15000.00 s per fine-tuning step, 3000.00 s per control step" in report
-    assert "**2 steps chosen** (a multiple of the guard's eval_every, 2)" in report and "2 steps at 160x128" in report
+    assert "**2 steps chosen** (a multiple of the guard's eval_every, 2)" in report
+    assert "2 steps at 96x96 windows of the images at 160x128" in report
     # the teacher's row beside the others, and the line comparing it with the output
     assert set(result["rows"]) == {"base", "bn_only", "adapted", "teacher"}
     teacher = result["rows"]["teacher"]
@@ -381,3 +391,20 @@ def test_minutes_time_real_steps_record_the_choice_and_a_rerun_keeps_it(indoor_3
         adapt.main({**budgeted, "train": {**budgeted["train"], "minutes": 2000}}, images, output)
     with pytest.raises(ConfigError, match=r"give train\.steps \(--steps\) or train\.minutes \(--minutes\)"):
         adapt.main({**budgeted, "train": {**budgeted["train"], "minutes": 1000, "steps": 4}}, images, output)
+
+
+def test_training_defaults_to_windows_at_the_bases_matching_size_and_crop_0_is_the_whole_images(monkeypatch,
+                                                                                                 tmp_path):
+    conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {}), None, None)
+    assert conf["train"]["long_side"] == models.confs["scenes"]["preprocessing"]["resize_max"]
+    assert conf["train"]["crop"] == 320
+    given = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {"train": {"long_side": 480}}), None, None)
+    assert given["train"]["long_side"] == 480
+    seen = []
+    monkeypatch.setattr(adapt, "main", lambda conf, *args, **kwargs: seen.append(conf) or {"conf": "scenes",
+                                                                                         "weights": "model.pt"})
+    folders = ["--images", str(tmp_path), "--output", str(tmp_path / "adapted")]
+    cli_main(["adapt", *folders, "--crop", "0", "--long-side", "320"])
+    cli_main(["adapt", *folders, "--crop", "256"])
+    cli_main(["adapt", *folders])
+    assert [conf.get("train") for conf in seen] == [{"long_side": 320, "crop": None}, {"crop": 256}, None]

@@ -103,7 +103,7 @@ def test_adapt_specialises_lightglue_without_a_batchnorm_control(indoor_320, tmp
     shutil.copytree(indoor_320 / "images", images)
     small = {"base": {"conf": "aliked+lightglue"}, "pairs": {"num_matched": 2, "sequential": 1}, "holdout": 0.25,
              "teacher": {"long_side": 160}, "bootstrap": {"min_matches": 10, "min_inliers": 8},
-             "train": {"steps": 2, "eval_every": 2, "long_side": 160}, "guard": {"max_pairs": 2}}
+             "train": {"steps": 2, "eval_every": 2, "long_side": 160, "crop": 96}, "guard": {"max_pairs": 2}}
     result = adapt.main(small, images, tmp_path / "adapted")
     assert set(result["rows"]) == {"base", "adapted"} and result["conf"] == "aliked+lightglue"
     assert "the detector frozen" in (tmp_path / "adapted" / "report.md").read_text()

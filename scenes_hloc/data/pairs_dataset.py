@@ -13,8 +13,10 @@ Each item (a dict, batched by the default collate):
 - ``R_supervision`` [3, 3], ``t_supervision`` [3]: the relative pose behind F (noisy under ``pose_noise_deg``;
   for bootstrap supervision with a model, recovered from E = K1ᵀ F K0 and the inliers, t unit; else I, 0);
 - ``depth0``, ``depth1``: [H, W] camera z-depth at input resolution (zeros without ``depth`` supervision);
-- ``matches0``, ``matches1``: [MAX_MATCHES, 2] a teacher's matches in input pixels with ``matches_valid``
-  [MAX_MATCHES] bool (``distill``; none valid otherwise);
+- ``matches0``, ``matches1``: [MAX_MATCHES, 2] a teacher's matches (the RANSAC inliers stored with a
+  bootstrapped F) in input pixels with ``matches_valid`` [MAX_MATCHES] bool (``bootstrap`` and ``distill``
+  pairs stored with inliers; none valid otherwise): the loss of ``distill`` pairs (``has_matches``), where
+  ``bootstrap`` pairs' training windows are cut (``data.crops``);
 - ``epipolar``: bool, supervised by F (``pose`` / ``bootstrap``); ``has_depth``: bool (``depth``);
   ``has_matches``: bool (``distill``);
 - ``scale0``, ``scale1``: [2] original / input pixel size; ``names``: (name0, name1).
@@ -208,7 +210,7 @@ class PairDataset(torch.utils.data.Dataset):
                 K0 = intrinsics_to_input(self.images[name0]["K"], scale0)
                 K1 = intrinsics_to_input(self.images[name1]["K"], scale1)
                 R_supervision, t_supervision = self.recovered_poses[(name0, name1)]
-            if self.supervision == "distill":
+            if (name0, name1) in self.matches:
                 teacher = self._teacher_matches(index, scale0, scale1)
                 matches[:, :teacher.shape[1]], matches_valid[:teacher.shape[1]] = teacher, True
         else:

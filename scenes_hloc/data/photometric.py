@@ -55,8 +55,9 @@ def photometric(images, masks, conf, generator):
     return out.clamp(0, 1) * valid
 
 
-def batch_generator(seed, step, rank):
+def batch_generator(seed, step, rank, stream=PHOTOMETRIC_STREAM):
     """The generator of one training step's draws: a pure function of (seed, step, rank), as the batches are, so
-    a resumed run augments exactly as an uninterrupted one."""
-    stream = np.random.default_rng((seed, step, rank, PHOTOMETRIC_STREAM))
-    return torch.Generator().manual_seed(int(stream.integers(2 ** 63)))
+    a resumed run augments exactly as an uninterrupted one; ``stream`` keeps the draws of one kind (augmentation,
+    ``crops``' windows) apart from the others."""
+    seeds = np.random.default_rng((seed, step, rank, stream))
+    return torch.Generator().manual_seed(int(seeds.integers(2 ** 63)))

@@ -78,6 +78,7 @@ MAPPING_S = 15.0
 RESERVE = 0.1
 
 ARCHITECTURE = "architecture"  # a train key the base's architecture decides (resolve)
+MATCHING = "matching"  # train.long_side: the long side the base's conf matches at (resolve)
 
 confs = {
     "default": {
@@ -91,9 +92,13 @@ confs = {
         # minutes: a time budget for the whole run (None: train.steps); the steps follow from measured step times
         # lr, train_only "architecture": what the base's architecture fine-tunes (its module's ADAPT: every weight
         # at 3e-5 for the networks trained end to end; XFeat-LoFTR's transformer alone at 1e-3); train_only: None
-        # (every weight) or parameter-name prefixes
-        "train": {"long_side": 320, "steps": 200, "batch_size": 2, "lr": ARCHITECTURE, "train_only": ARCHITECTURE,
-                  "lambda": 0.5, "batchnorm": "frozen", "eval_every": 100, "seed": 0, "minutes": None,
+        # (every weight) or parameter-name prefixes; long_side "matching": the base conf's run size; crop N: each
+        # step trains on N x N windows cut from the images at long_side (data.crops: the matching scale for the
+        # cost of a window), None: on the whole images. Windows of 320 at the matching size were above whole
+        # images at 320 on both seeds of a validation scene, for 1.05x the time (docs/adapt.md)
+        "train": {"long_side": MATCHING, "crop": 320, "steps": 200, "batch_size": 2, "lr": ARCHITECTURE,
+                  "train_only": ARCHITECTURE, "lambda": 0.5, "batchnorm": "frozen", "eval_every": 100, "seed": 0,
+                  "minutes": None,
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
         # candidate's F-fit uncertainty (median error over the root of the inliers: counts and precision on one
@@ -104,7 +109,8 @@ confs = {
 }
 
 # what a folder did for a key that its record lacks (added since): the default, except where the default changed
-RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"}, "train": {"train_only": None}},
+RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"},
+                                                    "train": {"train_only": None, "crop": None}},
                                   "adapt record defaults")
 
 
@@ -192,7 +198,7 @@ def finetune_config(conf, output, image_dir, image_size, update):
     config = {
         "seed": train["seed"], "output": str(output / "runs" / ("bn_only" if update == "batchnorm" else "adapted")),
         "model": {"conf": conf["base"]["conf"], "weights": conf["base"]["weights"], "train_pad_num_gt_min": 100},
-        "data": {"image_size": image_size,
+        "data": {"image_size": image_size, "crop": [train["crop"]] * 2 if train["crop"] else None,
                  "train": [{"collection": str(output), "images": str(Path(image_dir).resolve()),
                             "pairs": "pairs-train.txt", "supervision": SUPERVISIONS[train["loss"]],
                             "bootstrap": "supervision-train.h5"}]},
@@ -533,7 +539,8 @@ def base_checkpoint(conf, output):
 
 
 def resolve(conf, teacher_conf, model):
-    """The configuration with its defaults filled in: base weights, teacher, supervision."""
+    """The configuration with its defaults filled in: base weights, teacher, supervision, what the base's
+    architecture fine-tunes and the long side it matches at."""
     conf = copy.deepcopy(conf)
     sparse = is_sparse_trainable(conf["base"]["conf"])
     if sparse and conf["bn_only"]:
@@ -553,6 +560,8 @@ def resolve(conf, teacher_conf, model):
     for key in ("lr", "train_only"):
         if conf["train"][key] == ARCHITECTURE:
             conf["train"][key] = copy.deepcopy(fine_tuned[key])
+    if conf["train"]["long_side"] == MATCHING:
+        conf["train"]["long_side"] = get_conf(conf["base"]["conf"])["preprocessing"]["resize_max"]
     conf["supervision"] = "pose" if model is not None else "bootstrap"
     if conf["train"]["loss"] == "distill" and (model is not None or sparse):
         raise config_io.ConfigError(
@@ -569,6 +578,17 @@ def check_weights(conf):
         load_model(get_conf(name, weights=weights)["model"], "cpu")
 
 
+def check_crop(conf, image_dir, names):
+    """Refuse training windows larger than the images at the training long side."""
+    crop = conf["train"]["crop"]
+    size = training_size(conf["train"]["long_side"], image_dir, split_names(names, conf["holdout"])[0])
+    if crop is not None and crop > min(size):
+        raise config_io.ConfigError(
+            f"adapt conf: 'train.crop' {crop} does not fit the images of {image_dir} at a long side of "
+            f"{conf['train']['long_side']} ({size[0]}x{size[1]}): give a larger --long-side, a smaller --crop, or "
+            "--crop 0 (the whole images).")
+
+
 def check(conf, source="adapt conf"):
     number = config_io.check_number
     number(conf["holdout"], "holdout", source, above=0, maximum=0.5)
@@ -580,7 +600,10 @@ def check(conf, source="adapt conf"):
     if conf["guard"]["score"] not in evaluate.AGREEMENT_SCORES:
         raise config_io.ConfigError(f"{source}: 'guard.score' must be one of {list(evaluate.AGREEMENT_SCORES)}, got "
                                     f"{conf['guard']['score']!r}.")
-    number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
+    if conf["train"]["long_side"] != MATCHING:
+        number(conf["train"]["long_side"], "train.long_side", source, integer=True, minimum=64)
+    if conf["train"]["crop"] is not None:
+        number(conf["train"]["crop"], "train.crop", source, integer=True, minimum=64)
     number(conf["teacher"]["long_side"], "teacher.long_side", source, integer=True, minimum=64)
     number(conf["train"]["eval_every"], "train.eval_every", source, integer=True, minimum=1)
     if conf["train"]["lr"] != ARCHITECTURE:
@@ -634,6 +657,7 @@ def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_
     # the inputs are checked before the folder records its configuration: a refused run leaves no record that
     # would refuse its rerun with other settings
     collection = list_collection(image_dir)
+    check_crop(conf, image_dir, collection[0])
     check_weights(conf)
     inputs = {"images": str(image_dir.resolve()), "pairs": pairs and str(Path(pairs).resolve()),
               "model": model and str(Path(model).resolve())}
@@ -802,6 +826,8 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
     trained = ("LightGlue" if "bn_only" not in rows else "every weight" if parts is None
                else "only " + ", ".join(f"{prefix}*" for prefix in parts)) + f" at lr {conf['train']['lr']:g}"
     control = "; bn_only = the same steps with BatchNorm statistics only (no weight update)" if "bn_only" in rows else ""
+    crop = conf["train"]["crop"]
+    windows = f"{crop}x{crop} windows of the images at " if crop else ""
     rounds, every = "", round_length(conf)
     if every:
         refreshed = ", ".join(map(str, range(every, conf["train"]["steps"], every)))
@@ -809,8 +835,8 @@ def report(conf, image_dir, output, run, eval_model, eval_pairs, device, lap):
     markdown = (f"# Adaptation of {base_conf} to {image_dir}\n\n"
                 f"{len(names)} images ({len(train_names)} training, {len(holdout_names)} held out), supervision from "
                 f"{source}: F for {len(reference['train'])} of {len(parse_pairs(files['train']))} training pairs; "
-                f"{conf['train']['steps']} steps at {image_size[0]}x{image_size[1]}{rounds}, {trained}, {frozen}, "
-                f"{LOSS_NAMES[conf['train']['loss']]}.\n\n{budget}{verdict}\n\n"
+                f"{conf['train']['steps']} steps at {windows}{image_size[0]}x{image_size[1]}{rounds}, {trained}, "
+                f"{frozen}, {LOSS_NAMES[conf['train']['loss']]}.\n\n{budget}{verdict}\n\n"
                 f"Held-out pairs ({len(holdout)}) scored against their F (inliers within "
                 f"{conf['guard']['threshold']:.2f} px; the guard's score: {conf['guard']['score']}); SfM of their "
                 f"{len(paired)} images{control}.\n\n"

@@ -5,7 +5,8 @@
    user's photographs;
 2. ``adapt`` the package's default matcher to that folder, as ``scenes-hloc adapt`` does (pairs by retrieval, F
    bootstrapped from the base's own matches, the BatchNorm-only control, SCENES fine-tuning with the guard, its
-   report and pictures), with fewer steps than the command's default, trained at a long side of 480 (not 320);
+   report and pictures), with fewer steps than the command's default, trained on the whole images at a long side
+   of 480 (not on windows);
 3. match posed pairs of another trajectory of the same place (new views: ``test``, or ``val`` to choose settings)
    through hloc's ``match_dense`` with the base, the BatchNorm-only control and the adapted model, score their
    relative poses (the poses serve only this table) and reconstruct those images with pycolmap;
@@ -55,9 +56,11 @@ conf = {
     "split": "test",  # the trajectory the table scores: 'test', or 'val' to choose settings
     "eval_pairs": 24,  # its posed pairs, evenly spaced along it
     "match_long_side": 640,  # every learned-matcher match of the demo (the conf's own run size: None)
-    # scenes-hloc adapt's defaults, with fewer steps at a larger size: trained at a long side of 480 the adapted
-    # row was above the base and BatchNorm-only on each validation seed, at 320 on one of three (docs/demo.md)
-    "adapt": config_io.merge(adapt.confs["default"], {"train": {"steps": 100, "eval_every": 50, "long_side": 480}}),
+    # scenes-hloc adapt's defaults, with fewer steps on the whole images at a long side of 480: there the adapted
+    # row was above the base and BatchNorm-only on each validation seed, at 320 on one of three, on windows of 320
+    # at 640 on two of three (docs/demo.md)
+    "adapt": config_io.merge(adapt.confs["default"], {"train": {"steps": 100, "eval_every": 50, "long_side": 480,
+                                                                "crop": None}}),
     "report": True,  # pictures and SfM (benchmarks that only need the table skip them)
 }
 

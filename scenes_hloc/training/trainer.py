@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from .. import config as config_io
 from .. import logger
-from ..data import photometric
+from ..data import crops, photometric
 from ..data.pairs_dataset import SUPERVISIONS, PairDataset
 from ..io import atomic_write, check_own_folder, exclusive
 from ..io.pairs import parse_pairs, write_pairs
@@ -58,6 +58,7 @@ defaults = {
     "data": {
         "image_size": [640, 480],  # every input resized to [W, H] ...
         "resize_max": None,  # ... or long side scaled to N and padded to N x N
+        "crop": None,  # [W, H]: each step trains on windows of that size cut from the inputs (data.crops)
         "num_workers": 0,
         "train": [],  # datasets, see DATASET_DEFAULTS
         "eval": None,  # {"collection", "images", "model", "pairs", "max_pairs", "epi_threshold"}
@@ -172,6 +173,15 @@ def check_values(conf, source):
             number(side, f"data.image_size[{index}]", integer=True, minimum=8)
     if data["resize_max"] is not None:
         number(data["resize_max"], "data.resize_max", integer=True, minimum=8)
+    if data["crop"] is not None:
+        if not isinstance(data["crop"], list) or len(data["crop"]) != 2:
+            raise config_io.ConfigError(f"{source}: 'data.crop' must be null or [width, height], got {data['crop']!r}.")
+        for index, side in enumerate(data["crop"]):
+            number(side, f"data.crop[{index}]", integer=True, minimum=8)
+        inputs = data["image_size"] or [data["resize_max"]] * 2
+        if data["crop"][0] > inputs[0] or data["crop"][1] > inputs[1]:
+            raise config_io.ConfigError(f"{source}: 'data.crop' {data['crop']} is larger than the inputs "
+                                        f"({inputs[0]}x{inputs[1]}): windows are cut from them.")
     number(data["num_workers"], "data.num_workers", integer=True, minimum=0)
     for key in photometric.defaults:
         number(data["augment"][key], f"data.augment.{key}", minimum=0, maximum=1 if key == "probability" else None)
@@ -349,8 +359,11 @@ def build_network(conf):
 
 
 def check_input_size(conf, network):
-    """Fail before training when the configured input size does not fit the network."""
-    if conf["data"]["image_size"] is not None:
+    """Fail before training when the configured input size (a window's, with ``data.crop``) does not fit the
+    network."""
+    if conf["data"]["crop"] is not None:
+        width, height = conf["data"]["crop"]
+    elif conf["data"]["image_size"] is not None:
         width, height = conf["data"]["image_size"]
     else:
         width = height = conf["data"]["resize_max"]
@@ -698,6 +711,9 @@ def _train(conf, output, resume, rank, world_size, device):
         tic = time.perf_counter()
         for batch in progress:
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+            if conf["data"]["crop"] is not None:  # before float32: F follows the windows' offsets in float64
+                batch = crops.crop_batch(batch, conf["data"]["crop"],
+                                         photometric.batch_generator(conf["seed"], step, rank, crops.CROP_STREAM))
             for key in FLOAT64_KEYS:
                 batch[key] = batch[key].float()
             if conf["data"]["augment"]["probability"] > 0:
