@@ -578,10 +578,9 @@ def check_weights(conf):
         load_model(get_conf(name, weights=weights)["model"], "cpu")
 
 
-def check_crop(conf, image_dir, names):
-    """Refuse training windows larger than the images at the training long side."""
+def check_crop(conf, image_dir, size):
+    """Refuse training windows larger than the images at the training long side (``size``: ``training_size``)."""
     crop = conf["train"]["crop"]
-    size = training_size(conf["train"]["long_side"], image_dir, split_names(names, conf["holdout"])[0])
     if crop is not None and crop > min(size):
         raise config_io.ConfigError(
             f"adapt conf: 'train.crop' {crop} does not fit the images of {image_dir} at a long side of "
@@ -657,7 +656,8 @@ def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_
     # the inputs are checked before the folder records its configuration: a refused run leaves no record that
     # would refuse its rerun with other settings
     collection = list_collection(image_dir)
-    check_crop(conf, image_dir, collection[0])
+    image_size = training_size(conf["train"]["long_side"], image_dir, split_names(collection[0], conf["holdout"])[0])
+    check_crop(conf, image_dir, image_size)
     check_weights(conf)
     inputs = {"images": str(image_dir.resolve()), "pairs": pairs and str(Path(pairs).resolve()),
               "model": model and str(Path(model).resolve())}
@@ -680,15 +680,17 @@ def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_
         if distributed.is_main():
             with atomic_write(recorded) as tmp:
                 tmp.write_text(json.dumps(current, indent=1))
-        _adapt(conf, image_dir, collection, output, pairs, model, eval_model, eval_pairs, device, start)
+        _adapt(conf, image_dir, collection, image_size, output, pairs, model, eval_model, eval_pairs, device, start)
         distributed.barrier()
     logger.info("Adapted in %.1f min: %s", (time.perf_counter() - start) / 60, output / "adapted.json")
     return json.loads((output / "adapted.json").read_text())
 
 
-def _adapt(conf, image_dir, collection, output, pairs, model, eval_model, eval_pairs, device, started=None):
-    """collection: ``list_collection(image_dir)``; started: ``time.perf_counter()`` when the command began (what
-    a time budget has spent before this call's work)."""
+def _adapt(conf, image_dir, collection, image_size, output, pairs, model, eval_model, eval_pairs, device,
+           started=None):
+    """collection: ``list_collection(image_dir)``; image_size: the training images' [W, H] (``training_size`` of
+    the training names); started: ``time.perf_counter()`` when the command began (what a time budget has spent
+    before this call's work)."""
     start = time.perf_counter()
     started = start if started is None else started
 
@@ -733,7 +735,6 @@ def _adapt(conf, image_dir, collection, output, pairs, model, eval_model, eval_p
         write_pairs(output / "pairs-holdout-scored.txt", sorted(reference["holdout"])[:conf["guard"]["max_pairs"]])
 
     # 3-4. fine-tuning with the guard, and the BatchNorm-only control
-    image_size = training_size(conf["train"]["long_side"], image_dir, train_names)
     weights = {"base": base_checkpoint(conf, output)}
     budget = None
     if conf["train"]["minutes"] is not None:
