@@ -9,6 +9,7 @@ import torch
 from scenes_hloc.config import ConfigError
 from scenes_hloc.data import crops
 from scenes_hloc.geometry import epipolar_line_distance, fundamental_from_pose
+from scenes_hloc.pipelines import adapt
 from scenes_hloc.training import trainer
 
 from test_training import _config, _log
@@ -100,5 +101,9 @@ def test_a_run_on_windows_trains_on_them_and_refuses_windows_larger_than_its_inp
     assert json.loads((output / "config.json").read_text())["data"]["crop"] == [96, 64]
     with pytest.raises(ConfigError, match=r"'data\.crop' \[192, 64\] is larger than the inputs \(160x128\)"):
         trainer.load_config(_config(indoor_320, tmp_path / "large", data={"crop": [192, 64]}))
+    with pytest.raises(ConfigError, match=r"'data\.crop' must be null or \[width, height\], got 96"):
+        trainer.load_config(_config(indoor_320, tmp_path / "square", data={"crop": 96}))
+    with pytest.raises(ConfigError, match=r"'train\.crop' must be .*got 32"):
+        adapt.check(adapt.config_io.merge(adapt.confs["default"], {"train": {"crop": 32}}, "test"))
     with pytest.raises(ConfigError, match=r"data input size 100x64 does not fit"):
         trainer.main(_config(indoor_320, tmp_path / "odd", data={"crop": [100, 64]}))
