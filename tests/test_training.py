@@ -147,6 +147,39 @@ def test_train_only_trains_the_named_layers_and_keeps_the_rest_as_loaded(indoor_
         trainer.main({**conf, "output": str(tmp_path / "other")})
 
 
+def test_lr_scale_sets_each_prefix_its_share_of_the_lr(indoor_320, tmp_path):
+    from scenes_hloc.models.checkpoint import save_checkpoint
+    from scenes_hloc.models.matchformer import build_network
+    torch.manual_seed(3)
+    parent, _ = build_network("mini_la")
+    save_checkpoint(tmp_path / "parent.pt", parent, "matchformer", "mini_la")
+    optim = {**trainer.defaults["optim"], "lr": 1e-3, "lr_scale": {"backbone.": 0.1, "backbone.AttentionBlock1.": 0.0}}
+    trained = trainer.restrict_training(parent, None)
+    groups = trainer.learning_rate_groups(parent, trained, optim)
+    lr_of = {id(p): group["lr"] for group in groups for p in group["params"]}
+    names = dict(parent.named_parameters())
+    assert sum(len(group["params"]) for group in groups) == len(trained)
+    for name, parameter in names.items():  # the longest prefix decides
+        expected = 0.0 if name.startswith("backbone.AttentionBlock1.") else 1e-4 if name.startswith("backbone.") else 1e-3
+        assert lr_of[id(parameter)] == pytest.approx(expected), name
+
+    depth_only = [{"collection": str(indoor_320), "supervision": "depth"}]
+    conf = _config(indoor_320, tmp_path / "run", steps=2, data={"train": depth_only},
+                   model={"conf": "scenes_base", "weights": str(tmp_path / "parent.pt")},
+                   optim={"lr_scale": {"backbone.": 0.0}})
+    state, _ = read_checkpoint(trainer.main(conf))
+    backbone = [k for k in names if k.startswith("backbone.")]
+    others = [k for k in names if not k.startswith("backbone.")]
+    assert backbone and all(torch.equal(state[k], names[k]) for k in backbone)  # lr 0: not moved
+    assert any(not torch.equal(state[k], names[k]) for k in others)
+    conf["optim"].update(train_only=["fine_preprocess"], lr_scale={"backbone.": 0.1})
+    with pytest.raises(ConfigError, match=r"lr_scale: no trained parameter's name starts with \['backbone\.'\]"):
+        trainer.main({**conf, "output": str(tmp_path / "frozen")})
+    conf["optim"].update(train_only=None, lr_scale={"backbone.": -1})
+    with pytest.raises(ConfigError, match=r"optim\.lr_scale\['backbone\.'\]"):
+        trainer.main({**conf, "output": str(tmp_path / "negative")})
+
+
 def test_keep_best_scores_the_start_and_keeps_the_best_checkpoint(indoor_320, tmp_path):
     """Agreement with reference F's (here from the poses) at step 0 and at every evaluation; best.pt is the
     checkpoint of the best score (for an uncertainty, the lowest), the starting weights included."""

@@ -78,6 +78,9 @@ defaults = {
         # None: every parameter trains; else the names' prefixes of the parameters that train, e.g. a variant's
         # added layers (the rest, BatchNorm statistics included, stays as loaded)
         "train_only": None,
+        # {prefix: factor}: the parameters whose names start with prefix train at lr x factor (the longest prefix
+        # decides), e.g. a pretrained backbone's last blocks at a small share of the lr of the layers trained here
+        "lr_scale": {},
     },
     # keep_best: None, or the evaluation key (e.g. 'auc@10', 'inliers', 'fit_uncertainty_px') whose best checkpoint
     # becomes best.pt (the highest, or for errors and uncertainties the lowest: evaluate.better)
@@ -112,7 +115,7 @@ WRITES = ("config.json", "log.jsonl", "last.pt", "best.pt", "model.pt", "*.pt.tm
 
 
 def load_config(config):
-    conf = config_io.load(config, defaults)
+    conf = config_io.load(config, defaults, open_keys=("optim.lr_scale",))
     source = config if not isinstance(config, dict) else "config dict"
     if not isinstance(conf["data"]["train"], list) or not conf["data"]["train"]:
         raise config_io.ConfigError(f"{source}: data.train must list at least one dataset.")
@@ -150,6 +153,11 @@ def check_values(conf, source):
                                             or not all(isinstance(p, str) and p for p in optim["train_only"])):
         raise config_io.ConfigError(f"{source}: 'optim.train_only' must be null or a list of parameter-name prefixes, "
                                     f"got {optim['train_only']!r}.")
+    if not isinstance(optim["lr_scale"], dict) or not all(isinstance(p, str) and p for p in optim["lr_scale"]):
+        raise config_io.ConfigError(f"{source}: 'optim.lr_scale' must map parameter-name prefixes to factors, "
+                                    f"got {optim['lr_scale']!r}.")
+    for prefix, factor in optim["lr_scale"].items():
+        number(factor, f"optim.lr_scale[{prefix!r}]", minimum=0)
     if not isinstance(optim["betas"], list) or len(optim["betas"]) != 2:
         raise config_io.ConfigError(f"{source}: 'optim.betas' must be two numbers, got {optim['betas']!r}.")
     for index, beta in enumerate(optim["betas"]):
@@ -649,7 +657,8 @@ def _train(conf, output, resume, rank, world_size, device):
     if conf["optim"]["batchnorm"] == "frozen" and conf["optim"]["update"] == "weights":
         freeze_batchnorm(network)
     trained = restrict_training(network, conf["optim"]["train_only"])
-    optimizer = torch.optim.AdamW(trained, lr=conf["optim"]["lr"], betas=tuple(conf["optim"]["betas"]),
+    optimizer = torch.optim.AdamW(learning_rate_groups(network, trained, conf["optim"]), lr=conf["optim"]["lr"],
+                                  betas=tuple(conf["optim"]["betas"]),
                                   weight_decay=conf["optim"]["weight_decay"])
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(conf))
     last, start = output / "last.pt", 0
@@ -790,6 +799,23 @@ def restrict_training(network, prefixes):
     for name, parameter in named.items():
         parameter.requires_grad_(trains(name))
     return [parameter for name, parameter in named.items() if trains(name)]
+
+
+def learning_rate_groups(network, trained, optim):
+    """AdamW's parameter groups: the trained parameters at ``optim.lr`` times their ``optim.lr_scale`` factor."""
+    scales = optim["lr_scale"]
+    trained_ids = {id(parameter) for parameter in trained}
+    named = [(name, p) for name, p in network.named_parameters() if id(p) in trained_ids]
+    unmatched = [prefix for prefix in scales if not any(name.startswith(prefix) for name, _ in named)]
+    if unmatched:
+        raise config_io.ConfigError(f"optim.lr_scale: no trained parameter's name starts with {unmatched} (what "
+                                    f"trains is set by optim.train_only: {optim['train_only']}).")
+    groups = {}
+    for name, parameter in named:
+        prefix = max((p for p in scales if name.startswith(p)), key=len, default=None)
+        groups.setdefault(prefix, []).append(parameter)
+    return [{"params": params, "lr": optim["lr"] * (1.0 if prefix is None else scales[prefix])}
+            for prefix, params in groups.items()]
 
 
 def parameters_in_sync(network, world_size):
