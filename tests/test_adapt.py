@@ -321,12 +321,12 @@ def test_the_report_says_when_the_teacher_matches_better_than_the_output():
         return {"agreement": {"fit_uncertainty_px": uncertainty}, **({"pose": {"auc@10": auc}} if auc else {})}
     text = adapt.teacher_text(conf, {"adapted": row(0.5), "teacher": row(0.3)}, "adapted", "the teacher")
     assert text.startswith("**The teacher sift matches these images better than the adapted model** (the output: "
-                           "adapted; held-out fit_uncertainty_px 0.3 against 0.5): use it (`--conf sift`)")
+                           "adapted; held-out fit_uncertainty_px: the teacher 0.3, the output 0.5): use it (`--conf sift`)")
     assert "fitted to the teacher's own matches" in text
     # the pose benchmark, where both rows have it, decides: there the output is the better matcher
     text = adapt.teacher_text(conf, {"base": row(0.5, 40.0), "teacher": row(0.3, 30.0)}, "base", "the teacher")
     assert text.startswith("The output (base) matches these images at least as well as its teacher sift "
-                           "(AUC@10 30 against 40)")
+                           "(AUC@10: the teacher 30, the output 40)")
     bootstrapping = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], {}), None, None)
     assert "the base row's" in adapt.teacher_text(bootstrapping, {"base": row(0.5)}, "base", "the teacher 'scenes'")
 

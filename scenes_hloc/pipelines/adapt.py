@@ -486,7 +486,7 @@ def teacher_text(conf, rows, selected, source):
         key, theirs, ours = f"held-out {score}", teacher["agreement"][score], output["agreement"][score]
         better = evaluate.better(score, theirs, ours)
     shown = (lambda value: "none" if value is None else format(value, ".4g"))
-    compared = f"{key} {shown(theirs)} against {shown(ours)}"
+    compared = f"{key}: the teacher {shown(theirs)}, the output {shown(ours)}"
     caveat = (f"The held-out F were fitted to the teacher's own matches (at a long side of "
               f"{conf['teacher']['long_side']}), which favours it on the agreement measures"
               + ("; the pose benchmark does not." if key == "AUC@10" else
