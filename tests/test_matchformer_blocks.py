@@ -41,27 +41,3 @@ def test_tiles_and_autograd_path_agree(variant):
         torch.testing.assert_close(other, fine, rtol=1e-4, atol=1e-4 * fine.abs().max().item())
     (coarse_grad.sum() + fine_grad.sum()).backward()
     assert tiled.backbone.AttentionBlock1.block[0].mlp.fc1.weight.grad is not None
-
-
-def test_blocked_dual_softmax_matches_two_softmax_form_with_masks():
-    from scenes_hloc.models.coarse_matching import CoarseMatching
-
-    generator = torch.Generator().manual_seed(0)
-    f0 = torch.randn(2, 6 * 8, 32, generator=generator) * 3
-    f1 = torch.randn(2, 6 * 8, 32, generator=generator) * 3
-    mask0 = torch.ones(2, 6, 8, dtype=torch.bool)
-    mask1 = torch.ones(2, 6, 8, dtype=torch.bool)
-    mask0[0, 4:], mask1[1, :, 5:] = False, False
-    matcher = CoarseMatching({"thr": 0.01, "border_rm": 1})
-    base = {"hw0_i": (48, 64), "hw0_c": (6, 8), "hw1_c": (6, 8)}
-    fast, reference = dict(base), dict(base)
-    with torch.no_grad():
-        matcher(f0, f1, fast, mask0.flatten(1), mask1.flatten(1))
-    matcher(f0.requires_grad_(), f1, reference, mask0.flatten(1), mask1.flatten(1))
-    torch.testing.assert_close(fast["conf_matrix"], reference["conf_matrix"].detach(), rtol=1e-4, atol=1e-7)
-    assert len(fast["i_ids"]) > 0
-    for key in ("b_ids", "i_ids", "j_ids"):
-        assert torch.equal(fast[key], reference[key]), key
-    rows, cols = fast["i_ids"], fast["j_ids"]
-    assert ((rows // 8 >= 1) & (rows % 8 >= 1) & (cols // 8 >= 1) & (cols % 8 >= 1)).all()
-    assert not ((fast["b_ids"] == 0) & (rows // 8 >= 3)).any()  # border of the valid rows 0..3

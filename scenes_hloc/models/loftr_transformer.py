@@ -52,8 +52,14 @@ class EncoderLayer(nn.Module):
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
 
+    def is_identity(self):
+        """True where the output LayerNorm's gain and bias are zero (how XFeat-LoFTR's layers start)."""
+        return not (self.norm2.weight.any() or self.norm2.bias.any())
+
     def forward(self, x, source, x_mask=None, source_mask=None):
         """x: [M, L, C], source: [M, S, C]; masks [M, L], [M, S] (True = valid) -> [M, L, C]."""
+        if not torch.is_grad_enabled() and self.is_identity():
+            return x  # an untrained layer of XFeat-LoFTR adds exactly nothing: skipping it saves its cost
         q, k, v = self.q_proj(x), self.k_proj(source), self.v_proj(source)
         if x_mask is None and source_mask is None and k.shape[1] <= k.shape[2]:
             message = windowed_linear_attention(q, k, v, self.num_heads)

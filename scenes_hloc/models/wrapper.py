@@ -218,7 +218,7 @@ class DetectorFreeMatcher(nn.Module):
         check_conf(conf, arch.FAMILY, arch.VARIANTS, arch.missing_weights_message)
         self.net, self.checkpoint_header = arch.build_network(
             conf["variant"], conf["weights"], match_threshold=conf["match_threshold"], border_rm=conf["border_rm"],
-            **{key: conf[key] for key in self.network_options})
+            coarse={"conf_matrix": False}, **{key: conf[key] for key in self.network_options})
         started_from = (self.checkpoint_header or {}).get("variant", conf["variant"])
         if started_from != conf["variant"]:
             raise CheckpointError(
