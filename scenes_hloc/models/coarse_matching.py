@@ -30,9 +30,9 @@ default_config = {
 
 MASKED_LOGIT = -1e9
 FLOAT32_MIN_LOG = -87.0  # exp of it ≈ 1.6e-38, just above float32's smallest normal number
-# the row blocks of the streamed dual-softmax: on a 2-core CPU, 16 MiB blocks (341 rows of a 1024 px pair's 12,288
-# columns) made the two streamed passes 0.9 s against 1.6 s with 2 MiB ones: fewer, larger matrix products
-# (benchmarks/bench_coarse_matching.py varies it)
+# the row blocks of the streamed dual-softmax (341 rows of a 1024 px pair's 12,288 columns): on a 2-core CPU, 2 MiB
+# blocks were slower on both real pairs timed (0.52 and 0.98 s against 0.43 and 0.72 s: fewer, larger matrix
+# products), 64 MiB ones within the noise (0.54 and 0.53 s); benchmarks/bench_coarse_matching.py varies it
 BLOCK_BYTES = 1 << 24
 
 
