@@ -4,8 +4,8 @@ row-block size, beside its whole forward.
     python benchmarks/bench_coarse_matching.py [--pair IMAGE0 IMAGE1] [--sizes 640x480 1024x768]
                                                [--block-mib 2 16 64] [--repeats 3] [--threads N]
 
-The pair: ``--pair``'s two images, or two overlapping windows of scikit-image's astronaut (grey, 21 x 13 px apart:
-nearly the same image, so most cells are match candidates), resized to each size; the descriptors: the shipped
+The pair: ``--pair``'s two images, or bench_matchformer's test pair (scikit-image's camera picture and a copy shifted
+by 20 x 12 px: nearly the same image, so most cells are match candidates), resized to each size; the descriptors: the shipped
 default `scenes` (XFeat-LoFTR). Columns: the matches only (config ``conf_matrix`` off, as
 the hloc matcher runs it: a first pass over row blocks for the softmax normalisers, a second over the match
 candidates only, nothing [L, S] held), the same with the whole confidence matrix written (the LoFTR contract's
@@ -18,31 +18,28 @@ from pathlib import Path
 
 import cv2
 import torch
-from skimage import data
+import torch.nn.functional as F
 
+from bench_matchformer import test_pair
 from scenes_hloc.models import coarse_matching, get_conf, load_model
 from scenes_hloc.models.coarse_matching import CoarseMatching, dual_softmax_normalisers, match_candidates
 
-SHIFT = (21, 13)
-
-
 def grey_pair(paths):
-    """The two grey images of ``paths``, or two overlapping windows of the astronaut, SHIFT apart."""
-    if paths:
-        images = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in paths]
-        unread = [str(path) for path, image in zip(paths, images) if image is None]
-        if unread:
-            raise SystemExit(f"--pair: cannot read {', '.join(unread)} as an image")
-        return images
-    big = cv2.cvtColor(cv2.resize(data.astronaut(), (1024, 1024), interpolation=cv2.INTER_CUBIC), cv2.COLOR_RGB2GRAY)
-    x, y = SHIFT
-    return big[200:680, 100:740], big[200 + y:680 + y, 100 + x:740 + x]
+    """[1, 1, H, W] float images in [0, 1]: ``paths``' two images, or bench_matchformer's shifted picture pair."""
+    if not paths:
+        return test_pair(torch.device("cpu"))
+    images = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in paths]
+    unread = [str(path) for path, image in zip(paths, images) if image is None]
+    if unread:
+        raise SystemExit(f"--pair: cannot read {', '.join(unread)} as an image")
+    return [torch.from_numpy(image).float()[None, None] / 255 for image in images]
 
 
 def resized(image, width, height):
-    """[1, 1, H, W] float in [0, 1]."""
-    interpolation = cv2.INTER_AREA if width < image.shape[1] else cv2.INTER_LINEAR
-    return torch.from_numpy(cv2.resize(image, (width, height), interpolation=interpolation)).float()[None, None] / 255
+    """``image`` [1, 1, h, w] brought to [1, 1, height, width] (area filter down, bilinear up)."""
+    down = width < image.shape[-1]
+    return F.interpolate(image, size=(height, width), mode="area" if down else "bilinear",
+                         align_corners=None if down else False)
 
 
 def best_seconds(fn, repeats):
