@@ -16,7 +16,8 @@ sources' ground truth where they ship one), read in place, in a table of their o
 collections that settings are chosen on.
 A ``--confs`` entry ``CONF@R`` is the conf matching at a long side of R (its ``preprocessing.resize_max``), and
 ``CONF@R:U`` also upsamples images whose long side is below U to U (``model.min_long_side``): the sizes a conf's
-own are chosen from, each a row of its own.
+own are chosen from, each a row of its own. An entry of the package's own matchers may end in ``,KEY=VALUE`` model-conf settings (YAML
+values), as ``scenes,match_threshold=0.1``: a setting of the shipped network measured beside it.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
 ``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights`` on the same install
@@ -29,12 +30,14 @@ import re
 import statistics
 from pathlib import Path
 
+import yaml
+
 from bench_matchers import add_matcher_arguments, build_error, cached_summary, made_with, matcher_setup, run
 from scenes_hloc.data import posed_sequence, real_multiview, stereo_rig
 from scenes_hloc.data.prepare import recorded_libraries
 from scenes_hloc.io import atomic_write
 from scenes_hloc.io.pairs import parse_pairs
-from scenes_hloc.models import confs
+from scenes_hloc.models import ARCHITECTURES, architecture, confs
 from scenes_hloc.viz import plot_bars
 
 DEFAULT_CONFS = ["sift", "scenes", "scenes_real", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat",
@@ -49,17 +52,28 @@ def collection(folder, images=None, model=None, pairs=None, scores=None):
 
 
 def sized_conf(entry):
-    """(registry name, conf) of a ``--confs`` entry: ``CONF``, ``CONF@R`` or ``CONF@R:U`` (see the module's doc)."""
-    name, _, size = entry.partition("@")
+    """(registry name, conf) of a ``--confs`` entry: ``CONF``, ``CONF@R`` or ``CONF@R:U`` (R, U: long sides in px),
+    then any ``,KEY=VALUE`` model-conf settings (see the module's doc)."""
+    head, *settings = entry.split(",")
+    name, _, size = head.partition("@")
     conf = copy.deepcopy(confs[name]) if name in confs else None
     if conf is None or (size and not re.fullmatch(r"\d+(:\d+)?", size)):
         raise SystemExit(f"--confs takes CONF, CONF@R or CONF@R:U (R, U: long sides in px) with CONF a registry conf "
-                         f"(scenes-hloc matchers); got '{entry}'")
+                         f"(scenes-hloc matchers), then any ,KEY=VALUE model settings; got '{entry}'")
     if size:
         resize_max, _, min_long_side = size.partition(":")
         conf["preprocessing"]["resize_max"] = int(resize_max)
         if min_long_side:
             conf["model"]["min_long_side"] = int(min_long_side)
+    if settings and conf["model"]["name"] not in ARCHITECTURES:
+        raise SystemExit(f"--confs '{entry}': ,KEY=VALUE settings apply to the package's own matchers only")
+    keys = set(architecture(conf["model"]["name"]).Matcher.default_conf) if settings else set()
+    for setting in settings:
+        key, sep, value = setting.partition("=")
+        if not sep or key not in keys:
+            raise SystemExit(f"--confs '{entry}': '{setting}' is not KEY=VALUE with KEY one of {name}'s model conf "
+                             f"keys ({', '.join(sorted(keys))})")
+        conf["model"][key] = yaml.safe_load(value)
     return name, conf
 
 
