@@ -51,15 +51,13 @@ FLUSH_SECONDS = 60  # raw matches reach the disk at least this often, so a crash
 # conf) and sift (no weights needed: runs on a fresh machine); peers stay sparse matchers
 MATCHERS = [name for name, conf in models.confs.items()
             if conf["model"]["name"] in models.ARCHITECTURES or conf["model"]["name"] == "sift"]
-# registry matchers without a coarse match threshold
-THRESHOLDLESS = {"sift"}
 
 
 def _conf(matcher, resize_max, max_error, cell_size, suffix=""):
     return {
         "output": f"matches-{matcher}{suffix}",
         "model": {"name": MODEL_NAME, "conf": matcher, "weights": None,
-                  "match_threshold": None if matcher in THRESHOLDLESS else 0.2, "max_num_matches": None},
+                  "match_threshold": None, "max_num_matches": None},  # None: the registry conf's
         "preprocessing": {"grayscale": True, "resize_max": resize_max, "dfactor": 8},
         "max_error": max_error,  # max distance (px) of a match to the keypoint it is assigned to
         "cell_size": cell_size,  # at most one keypoint per cell of this size (px)

@@ -132,6 +132,11 @@ def test_confs_are_hloc_shaped_and_resolve_lazily():
         assert {"name", "weights", "match_threshold", "max_num_matches"} <= set(conf["model"])
     aachen = match_dense.confs["scenes_aachen"]
     assert (aachen["preprocessing"]["resize_max"], aachen["cell_size"], aachen["max_error"]) == (640, 8, 2)
+    # the coarse threshold is the registry conf's (XFeat-LoFTR's 0.1, the others' 0.2) unless the conf sets one
+    assert match_dense.resolve_model_conf(match_dense.confs["scenes"]["model"])["match_threshold"] == 0.1
+    assert match_dense.resolve_model_conf({**match_dense.confs["scenes"]["model"], "match_threshold": 0.3}
+                                          )["match_threshold"] == 0.3
+    assert "match_threshold" not in match_dense.resolve_model_conf(match_dense.confs["scenes_base"]["model"])
     with pytest.raises(KeyError, match="no_such_conf"):
         match_dense.DenseMatcher({"name": "scenes", "conf": "no_such_conf"})
     with pytest.raises(FileNotFoundError, match="nothing is downloaded"):

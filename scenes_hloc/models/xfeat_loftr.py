@@ -50,6 +50,10 @@ INITIAL_TEMPERATURE = 40.0
 # released backbone and refinement stay as released. Fine-tuning every weight at 3e-5 instead moved the held-out
 # median epipolar error of the demo's hall from 0.8 to 2.0 px in 50 steps (docs/demo.md)
 ADAPT = {"train_only": ["loftr_coarse.", "coarse_matching."], "lr": 1e-3}
+# the dual-softmax confidence a coarse match needs: 0.1, where LoFTR uses 0.2, chosen on the validation scenes of the
+# real multi-view pack by a rule set before the run (mean AUC@10 84.1 at 0.1, 82.1 at 0.2, 81.3 at 0.05;
+# docs/pretrained_default.md): XFeat's cosines times the temperature spread the confidence over more cells
+MATCH_THRESHOLD = 0.1
 
 
 def released_file():
@@ -68,12 +72,12 @@ def released_file():
 # 83.0 with the images brought to 640 and upsampled to 1024 (docs/pretrained_default.md): XFeat's features were
 # trained at the scale of that size, whatever detail the image holds
 CONFS = {f"xfeat_loftr_{variant}": {"model": {"name": ARCH, "variant": variant, "weights": released_file(),
-                                              "min_long_side": 1024},
+                                              "min_long_side": 1024, "match_threshold": MATCH_THRESHOLD},
                                     "preprocessing": {"grayscale": True, "resize_max": 1024}}
          for variant in VARIANTS}
 
 
-def network_config(variant, thr=0.2, border_rm=1):
+def network_config(variant, thr=MATCH_THRESHOLD, border_rm=1):
     if variant not in VARIANTS:
         raise KeyError(f"Unknown {FAMILY} variant '{variant}'; available: {', '.join(VARIANTS)}")
     return {
@@ -105,7 +109,7 @@ def load_released(network, state, path):
     network.load_state_dict(state, strict=False)
 
 
-def build_network(variant, weights=None, match_threshold=0.2, border_rm=None, coarse=None):
+def build_network(variant, weights=None, match_threshold=MATCH_THRESHOLD, border_rm=None, coarse=None):
     """(network, checkpoint header or None); ``weights``: XFeat's released file or a package checkpoint. None
     starts from the released file of the installed wheel: the architecture stands on XFeat's trained features,
     so a randomly initialised backbone is never what a training run wants."""
@@ -180,4 +184,4 @@ class Matcher(FitEachMatcher):
 
     architecture = sys.modules[__name__]
     size_multiple = XFeatBackbone.size_multiple
-    default_conf = {**FitEachMatcher.default_conf, "name": ARCH, "variant": "lt4"}
+    default_conf = {**FitEachMatcher.default_conf, "name": ARCH, "variant": "lt4", "match_threshold": MATCH_THRESHOLD}
