@@ -16,8 +16,9 @@ sources' ground truth where they ship one), read in place, in a table of their o
 collections that settings are chosen on.
 A ``--confs`` entry ``CONF@R`` is the conf matching at a long side of R (its ``preprocessing.resize_max``), and
 ``CONF@R:U`` also upsamples images whose long side is below U to U (``model.min_long_side``): the sizes a conf's
-own are chosen from, each a row of its own. An entry of the package's own matchers may end in ``,KEY=VALUE`` model-conf settings (YAML
-values), as ``scenes,match_threshold=0.1``: a setting of the shipped network measured beside it.
+own are chosen from, each a row of its own. An entry of the package's own matchers may end in ``,KEY=VALUE``
+model-conf settings (YAML values), as ``scenes,match_threshold=0.1``: a setting of the shipped network measured
+beside it.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
 ``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights`` on the same install

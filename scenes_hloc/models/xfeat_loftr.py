@@ -52,7 +52,7 @@ INITIAL_TEMPERATURE = 40.0
 ADAPT = {"train_only": ["loftr_coarse.", "coarse_matching."], "lr": 1e-3}
 # the dual-softmax confidence a coarse match needs: 0.1, where LoFTR uses 0.2, chosen on the validation scenes of the
 # real multi-view pack by a rule set before the run (mean AUC@10 84.1 at 0.1, 82.1 at 0.2, 81.3 at 0.05;
-# docs/pretrained_default.md): XFeat's cosines times the temperature spread the confidence over more cells
+# docs/pretrained_default.md): 27-59 % more matches there, at a lower precision, gave better poses
 MATCH_THRESHOLD = 0.1
 
 
