@@ -3,7 +3,7 @@
     python benchmarks/bench_adapt_demo.py [--seeds 3] [--first-seed 11] [--split test|val]
                                           [--output outputs/bench_adapt_demo] [--steps N] [--images N]
                                           [--eval-pairs N] [--lr LR] [--long-side PX] [--crop PX]
-                                          [--train-only all|PREFIX ...] [--report]
+                                          [--positive-min-conf C] [--train-only all|PREFIX ...] [--report]
 
 Seed i is the first seed + i (the demo's 11, 12, 13): each renders its own place (room, trajectories, sensor noise) and
 adapts to it; every run is ``adapt_demo.main(OUTPUT/<settings>_seed-S, overrides)``, i.e. ``scenes-hloc demo
@@ -39,13 +39,16 @@ def main():
     parser.add_argument("--lr", type=float, help="fine-tuning learning rate (default: the base architecture's)")
     parser.add_argument("--long-side", type=int, help="training input long side")
     parser.add_argument("--crop", type=int, help="train on windows of PX x PX of the images at --long-side")
+    parser.add_argument("--positive-min-conf", type=float,
+                        help="coarse rows below this best on-line confidence get no positive (default 0: every row)")
     parser.add_argument("--train-only", nargs="+", metavar="PREFIX",
                         help="parameter-name prefixes that train, or 'all' (default: the base architecture's)")
     parser.add_argument("--report", action="store_true", help="also pictures and SfM")
     args = parser.parse_args()
     overrides = {"split": args.split, "report": args.report,
                  **{k: getattr(args, k) for k in ("images", "eval_pairs") if getattr(args, k) is not None}}
-    train = {k: getattr(args, k) for k in ("lr", "long_side", "crop") if getattr(args, k) is not None}
+    train = {k: getattr(args, k) for k in ("lr", "long_side", "crop", "positive_min_conf")
+             if getattr(args, k) is not None}
     if args.steps is not None:
         train.update(steps=args.steps, eval_every=max(1, args.steps // 2))
     if args.train_only is not None:

@@ -100,6 +100,31 @@ def test_coarse_loss_counts_only_the_supervised_rows(kind):
     assert target[1].any() and mixed.item() == pytest.approx(alone.item(), rel=1e-6)
 
 
+def test_rows_below_the_positive_floor_get_no_target_and_keep_only_off_line_negatives():
+    """positive_min_conf: a row whose best on-line cell is below it gets no positive, its on-line cells are left
+    out of the BCE (moving them changes nothing) and its off-line cells stay negatives (moving them does)."""
+    F = _fundamental(3)[None].double()
+    on_line = epipolar_cell_mask(F, (H_C, W_C), (H_C, W_C), (CELL, CELL), (CELL, CELL))
+    conf = torch.rand(1, H_C * W_C, H_C * W_C, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 0.05
+    confident = torch.nonzero(on_line[0].any(-1))[::2, 0]  # every other valid row gets a confident on-line cell
+    for i in confident:
+        conf[0, i, torch.nonzero(on_line[0, i])[0, 0]] = 0.6
+    target, rows = epipolar_pseudo_ground_truth(conf, on_line, min_conf=0.1)
+    labelled = target[0].any(-1)
+    assert torch.equal(torch.nonzero(labelled)[:, 0], confident)
+    assert torch.equal(epipolar_pseudo_ground_truth(conf, on_line)[0].any(-1), rows)  # 0: every valid row
+    unlabelled = torch.nonzero(rows[0] & ~labelled)[0, 0]
+    off_line = torch.nonzero(~on_line[0, unlabelled])[0, 0]
+    on_line_cell = torch.nonzero(on_line[0, unlabelled])[0, 0]
+    loss = coarse_epipolar_loss(conf, target, rows, {"coarse_loss": "bce"}, on_line)
+    moved_on, moved_off = conf.clone(), conf.clone()
+    moved_on[0, unlabelled, on_line_cell] = 0.9
+    moved_off[0, unlabelled, off_line] = 0.9
+    assert coarse_epipolar_loss(moved_on, target, rows, {"coarse_loss": "bce"}, on_line).item() == \
+        pytest.approx(loss.item(), rel=1e-12)
+    assert coarse_epipolar_loss(moved_off, target, rows, {"coarse_loss": "bce"}, on_line) > loss + 1e-3
+
+
 @pytest.mark.parametrize("argmax", [True, False])
 def test_bce_is_the_row_sum_of_entry_wise_cross_entropies(argmax):
     """The one-pass form against its definition: −[t·log p + (1 − t)·log(1 − p)] summed over each supervised

@@ -28,6 +28,9 @@ from ..geometry import fundamental_from_pose
 defaults = {
     "theta": math.sqrt(2),  # on-line radius in half cell widths: the line passes through the cell
     "argmax": True,  # False = the whole line is positive (the paper's diverging ablation)
+    # a row whose best on-line confidence is below this gets no positive, and its on-line cells no negative (0: every
+    # row, the paper): cells whose match is occluded or out of view are not taught a match along their line
+    "positive_min_conf": 0.0,
     "coarse_loss": "bce",  # 'bce' (MatchFormer in the paper) or 'focal' (LoFTR sparse focal, ASpanFormer)
     "focal_alpha": 0.25,
     "focal_gamma": 2.0,
@@ -207,28 +210,32 @@ def epipolar_cell_mask(F, hw0_c, hw1_c, cell_size0, cell_size1, mask1=None, pose
     return on_line
 
 
-def epipolar_pseudo_ground_truth(conf_matrix, on_line, argmax=True):
+def epipolar_pseudo_ground_truth(conf_matrix, on_line, argmax=True, min_conf=0.0):
     """The pseudo ground truth of the coarse epipolar loss.
 
     conf_matrix: [N, L, S] matching confidences; on_line: [N, L, S] from ``epipolar_cell_mask``.
     With ``argmax`` each row's target is its single highest-confidence on-line cell (ties: the
-    lowest index); otherwise every on-line cell. Returns (target [N, L, S] bool, rows [N, L] bool:
-    rows whose line crosses image1).
+    lowest index); otherwise every on-line cell. With ``argmax`` and ``min_conf`` > 0, a row whose best on-line
+    confidence is below ``min_conf`` gets no target (``coarse_epipolar_loss`` then leaves its on-line cells out).
+    Returns (target [N, L, S] bool, rows [N, L] bool: rows whose line crosses image1).
     """
     rows = on_line.any(-1)
     if not argmax:
         return on_line, rows
     masked = torch.where(on_line, conf_matrix.detach(), -math.inf)
-    best = masked.argmax(-1, keepdim=True)
-    target = torch.zeros_like(on_line).scatter_(-1, best, True) & rows[..., None]
+    best_conf, best = masked.max(-1, keepdim=True)
+    labelled = rows[..., None] & (best_conf >= min_conf)
+    target = torch.zeros_like(on_line).scatter_(-1, best, True) & labelled
     return target, rows
 
 
-def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
+def coarse_epipolar_loss(conf_matrix, target, rows, conf=None, on_line=None):
     """Classification loss of the coarse confidences against the pseudo ground truth.
 
     'bce': binary cross-entropy of each valid row (one classification of an image0 cell over all image1
-    cells: summed over the row), averaged over the rows;
+    cells: summed over the row), averaged over the rows; given ``on_line`` [N, L, S], a valid row without a target
+    (``positive_min_conf``) has only its off-line cells as negatives: its match lies somewhere on the line, or
+    nowhere in image1;
     'focal': LoFTR's sparse focal loss on the positive entries of the valid rows only (mean).
     Only ``rows`` count in either form: a target entry outside them (a depth-supervised sample of a mixed
     batch, a row whose line misses image1) is ignored. Returns a scalar (0 when no row is valid, keeping
@@ -241,7 +248,10 @@ def coarse_epipolar_loss(conf_matrix, target, rows, conf=None):
     if conf["coarse_loss"] == "bce":
         # a row's sum −Σ_j log(1 − p_j) − Σ_targets [log p − log(1 − p)]: one pass over the [N, L, S] entries
         # instead of an entry-wise mix of both logs (training at 640×480 spends seconds in such passes)
-        negatives = torch.log1p(-p).sum(-1)[rows].sum()
+        negatives = torch.log1p(-p)
+        if on_line is not None:
+            negatives = negatives.masked_fill(on_line & ~target.any(-1, keepdim=True), 0.0)
+        negatives = negatives.sum(-1)[rows].sum()
         positives = p[target & rows[..., None]]
         return -(negatives + (positives.log() - torch.log1p(-positives)).sum()) / rows.sum()
     if conf["coarse_loss"] == "focal":

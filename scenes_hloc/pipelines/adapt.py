@@ -98,7 +98,7 @@ confs = {
         # images at 320 on both seeds of a validation scene, for 1.05x the time (docs/adapt.md)
         "train": {"long_side": MATCHING, "crop": 320, "steps": 200, "batch_size": 2, "lr": ARCHITECTURE,
                   "train_only": ARCHITECTURE, "lambda": 0.5, "batchnorm": "frozen", "eval_every": 100, "seed": 0,
-                  "minutes": None,
+                  "minutes": None, "positive_min_conf": 0.0,  # losses.epipolar's: 0, every row gets a positive
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
         # candidate's F-fit uncertainty (median error over the root of the inliers: counts and precision on one
@@ -202,7 +202,7 @@ def finetune_config(conf, output, image_dir, image_size, update):
                  "train": [{"collection": str(output), "images": str(Path(image_dir).resolve()),
                             "pairs": "pairs-train.txt", "supervision": SUPERVISIONS[train["loss"]],
                             "bootstrap": "supervision-train.h5"}]},
-        "loss": {"lambda": train["lambda"], "coarse_loss": "bce"},
+        "loss": {"lambda": train["lambda"], "coarse_loss": "bce", "positive_min_conf": train["positive_min_conf"]},
         "optim": {"lr": train["lr"], "weight_decay": 0.01, "batch_size": train["batch_size"], "steps": train["steps"],
                   "warmup_steps": min(20, train["steps"] // 5), "grad_clip": 0.5, "precision": "bf16",
                   "update": update, "batchnorm": train["batchnorm"],
@@ -615,6 +615,7 @@ def check(conf, source="adapt conf"):
                                     f"prefixes, got {train_only!r}.")
     if conf["train"]["minutes"] is not None:
         number(conf["train"]["minutes"], "train.minutes", source, above=0)
+    number(conf["train"]["positive_min_conf"], "train.positive_min_conf", source, minimum=0, maximum=1)
     if conf["train"]["loss"] not in SUPERVISIONS:
         raise config_io.ConfigError(f"{source}: 'train.loss' must be one of {sorted(SUPERVISIONS)}, got "
                                     f"{conf['train']['loss']!r}.")

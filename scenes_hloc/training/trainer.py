@@ -461,9 +461,10 @@ def training_loss(network, batch, loss_conf, autocast):
         on_line = candidate_cells(batch, Fm, hw_c, cell, loss_conf, mask1)
         if "mask0" in data:
             on_line &= data["mask0"].flatten(1)[:, :, None]
-        target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"])
+        target, rows = epipolar.epipolar_pseudo_ground_truth(data["conf_matrix"], on_line, loss_conf["argmax"],
+                                                             loss_conf["positive_min_conf"])
         rows &= epipolar_rows[:, None]
-        coarse = epipolar.coarse_epipolar_loss(data["conf_matrix"], target, rows, loss_conf)
+        coarse = epipolar.coarse_epipolar_loss(data["conf_matrix"], target, rows, loss_conf, on_line)
         supervised_pairs.append((target & rows[..., None]).nonzero(as_tuple=True))
         predicted = epipolar_rows[data["m_bids"]]
         fine = epipolar.fine_epipolar_loss(data["mkpts0_f"][predicted], data["mkpts1_f"][predicted], Fm,
