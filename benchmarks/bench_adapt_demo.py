@@ -1,7 +1,7 @@
 """``scenes-hloc demo`` over several seeds: does the adapted row beat the base and the BatchNorm-only control on each?
 
     python benchmarks/bench_adapt_demo.py [--seeds 3] [--first-seed 11] [--split test|val]
-                                          [--output outputs/bench_adapt_demo] [--steps N] [--images N]
+                                          [--output outputs/bench_adapt_demo] [--domain NAME] [--steps N] [--images N]
                                           [--eval-pairs N] [--lr LR] [--long-side PX] [--crop PX]
                                           [--positive-min-conf C] [--train-only all|PREFIX ...] [--report]
 
@@ -33,6 +33,7 @@ def main():
     parser.add_argument("--first-seed", type=int, default=adapt_demo.conf["seed"])
     parser.add_argument("--split", choices=["test", "val"], default="test")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_adapt_demo"))
+    parser.add_argument("--domain", help="the place's domain config in configs/ (default: the demo's hall)")
     parser.add_argument("--steps", type=int, help="fine-tuning steps (and the control's)")
     parser.add_argument("--images", type=int, help="images of the user's folder")
     parser.add_argument("--eval-pairs", type=int, help="posed pairs scored")
@@ -46,7 +47,7 @@ def main():
     parser.add_argument("--report", action="store_true", help="also pictures and SfM")
     args = parser.parse_args()
     overrides = {"split": args.split, "report": args.report,
-                 **{k: getattr(args, k) for k in ("images", "eval_pairs") if getattr(args, k) is not None}}
+                 **{k: getattr(args, k) for k in ("domain", "images", "eval_pairs") if getattr(args, k) is not None}}
     train = {k: getattr(args, k) for k in ("lr", "long_side", "crop", "positive_min_conf")
              if getattr(args, k) is not None}
     if args.steps is not None:
