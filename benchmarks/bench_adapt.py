@@ -11,6 +11,7 @@ or a grid of settings over the scenes of the real multi-view pack and over seeds
                                      [--batchnorm frozen train] [--loss epipolar distill] [--rounds 1 3]
                                      [--teacher base aliked+lightglue] [--teacher-long-side 640 960]
                                      [--minutes N] [--eval-every N] [--eval-pairs N]
+                                     [--train-only PREFIX ...] [--lr-scale PREFIX=FACTOR ...]
 
 The demo's hall (``synth_drone``, or another domain config of ``configs/`` with --domain), rendered for --seed at
 --scale times the demo's 320x240, by default 640x480 as photographs are nearer the matcher's 960 px run size than
@@ -26,8 +27,8 @@ the report's pose benchmark (all its pairs, or the first --eval-pairs). The pack
 the collections settings are chosen on, never those a result is reported on; the weights adapted here stay in
 --output as measurements (class-b photographs never train weights that are shipped; ``--licence-class a`` keeps
 the scenes that may also be adaptation targets of shipped weights). Every axis option takes several values and the
-grid is their product (an axis not given: ``adapt``'s default), each setting run for every scene and every
---train-seeds seed. Per setting, a table: per scene the AUC@10 of the base, the BatchNorm-only control and the
+grid is their product (an axis not given: ``adapt``'s default; --train-only and --lr-scale apply to every setting),
+each setting run for every scene and every --train-seeds seed. Per setting, a table: per scene the AUC@10 of the base, the BatchNorm-only control and the
 adapted output (the guard's choice: the base where it kept it) as mean ± std over the seeds, the teacher's where it
 is not the base, and the per-seed gains of the output and of the control over the base. A run's summary is kept in
 ``--output/SCENE/SETTING/seed-S/result.json`` beside its adapt folder: a rerun reads it back, and a run killed
@@ -56,6 +57,15 @@ AXES = {"long_side": (("train", "long_side"), "long_side"), "crop": (("train", "
 ROWS = ("base", "bn_only", "adapted", "teacher")
 
 
+def prefix_factor(text):
+    """A --lr-scale item PREFIX=FACTOR as (prefix, factor)."""
+    prefix, _, factor = text.rpartition("=")
+    try:
+        return prefix, float(factor)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected PREFIX=FACTOR (e.g. backbone.=0.03), got {text!r}") from None
+
+
 def settings(args):
     """[(label, adapt overrides)] of the grid: the product of the axes' values (an axis not given: the default)."""
     given = {name: getattr(args, name) for name in AXES if getattr(args, name)}
@@ -76,6 +86,12 @@ def settings(args):
         for key in ("minutes", "eval_every"):
             if getattr(args, key) is not None:
                 overrides.setdefault("train", {})[key] = labels[key] = getattr(args, key)
+        if args.train_only is not None:
+            overrides.setdefault("train", {})["train_only"] = args.train_only
+            labels["train_only"] = "+".join(args.train_only)
+        if args.lr_scale:
+            overrides.setdefault("train", {})["lr_scale"] = args.lr_scale
+            labels["lr_scale"] = "+".join(f"{prefix}{factor:g}" for prefix, factor in args.lr_scale.items())
         grid.append(("_".join(f"{k}-{v}" for k, v in sorted(labels.items())) or "defaults", overrides))
     return grid
 
@@ -83,7 +99,7 @@ def settings(args):
 def refused(overrides):
     """adapt's message where it refuses a setting of the grid before any work, else None."""
     try:
-        adapt.check(adapt.config_io.merge(adapt.confs["default"], overrides, "grid setting"))
+        adapt.check(adapt.config_io.merge(adapt.confs["default"], overrides, "grid setting", adapt.OPEN_KEYS))
     except adapt.config_io.ConfigError as error:
         return str(error)
     train = overrides.get("train", {})
@@ -110,7 +126,7 @@ def run_scene(scene, label, overrides, seed, args):
     conf = {**overrides, "train": {**overrides.get("train", {}), "seed": seed}}
     if cache.exists():  # made with today's defaults, or refused naming what changed (a default since, say)
         recorded = json.loads((folder / "adapt" / "adapt-config.json").read_text())["conf"]
-        current = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], conf, "grid setting"),
+        current = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], conf, "grid setting", adapt.OPEN_KEYS),
                                 conf.get("teacher"), None)
         adapt.config_io.check_unchanged(recorded, json.loads(json.dumps(current)), str(cache),
                                         defaults=adapt.RECORD_DEFAULTS)
@@ -261,9 +277,14 @@ def main():
     parser.add_argument("--rounds", type=int, nargs="+", help="bootstrapping rounds (F re-estimated by the student)")
     parser.add_argument("--minutes", type=float, help="adapt's time budget instead of --steps")
     parser.add_argument("--eval-every", type=int, help="the guard's interval (default adapt's)")
+    parser.add_argument("--train-only", nargs="+", metavar="PREFIX",
+                        help="parameter-name prefixes that train, for every setting (default: the base architecture's)")
+    parser.add_argument("--lr-scale", nargs="+", metavar="PREFIX=FACTOR", type=prefix_factor, default=[],
+                        help="trained parameters named PREFIX... train at lr x FACTOR, for every setting")
     parser.add_argument("--train-seeds", type=int, nargs="+",
                         help="training seeds, each a run of every setting (default: adapt's, 0)")
     args = parser.parse_args()
+    args.lr_scale = dict(args.lr_scale)
     if args.output is None:
         args.output = Path("outputs/bench_adapt_multiview" if args.multiview else "outputs/bench_adapt")
     if args.multiview is not None:

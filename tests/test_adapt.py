@@ -146,6 +146,8 @@ def test_bad_folders_fail_clearly_and_write_no_model(indoor_320, tmp_path, fast_
         adapt.main({**SMALL, "guard": {"score": "auc@10"}}, images, tmp_path / "out-score")
     with pytest.raises(ConfigError, match=r"'train\.train_only' must be 'architecture'.*prefixes, got 'backbone'"):
         adapt.main({**SMALL, "train": {**SMALL["train"], "train_only": "backbone"}}, images, tmp_path / "out-parts")
+    with pytest.raises(ConfigError, match=r"'train\.positive_min_conf' must be .*1.*got 1\.5"):
+        adapt.main({**SMALL, "train": {**SMALL["train"], "positive_min_conf": 1.5}}, images, tmp_path / "out-floor")
     # the command line: one line naming the problem, exit status 1
     assert cli_main(["adapt", "--images", str(few), "--output", str(tmp_path / "cli")]) == 1
     assert "holds 3 images" in capsys.readouterr().err

@@ -99,6 +99,9 @@ confs = {
         "train": {"long_side": MATCHING, "crop": 320, "steps": 200, "batch_size": 2, "lr": ARCHITECTURE,
                   "train_only": ARCHITECTURE, "lambda": 0.5, "batchnorm": "frozen", "eval_every": 100, "seed": 0,
                   "minutes": None, "positive_min_conf": 0.0,  # losses.epipolar's: 0, every row gets a positive
+                  # {prefix: factor}: trained parameters named so train at lr x factor (the trainer's optim.lr_scale),
+                  # e.g. a pretrained backbone's last blocks un-frozen in train_only at a small share of lr
+                  "lr_scale": {},
                   "loss": "epipolar"},  # 'epipolar' (SCENES, F alone) or 'distill' (the teacher's inlier matches)
         # threshold: px at a long side of 640; max_pairs: held-out pairs scored; score: an agreement key, the
         # candidate's F-fit uncertainty (median error over the root of the inliers: counts and precision on one
@@ -109,6 +112,7 @@ confs = {
 }
 
 # what a folder did for a key that its record lacks (added since): the default, except where the default changed
+OPEN_KEYS = ("train.lr_scale",)  # sections whose keys are the user's (parameter-name prefixes)
 RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"},
                                                     "train": {"train_only": None, "crop": None}},
                                   "adapt record defaults")
@@ -207,7 +211,8 @@ def finetune_config(conf, output, image_dir, image_size, update):
                   "warmup_steps": min(20, train["steps"] // 5), "grad_clip": 0.5, "precision": "bf16",
                   "update": update, "batchnorm": train["batchnorm"],
                   # the control re-estimates every BatchNorm layer's statistics: no part of it is frozen
-                  "train_only": train["train_only"] if update == "weights" else None},
+                  "train_only": train["train_only"] if update == "weights" else None,
+                  "lr_scale": train["lr_scale"] if update == "weights" else {}},
         "schedule": {"checkpoint_every": train["eval_every"], "log_every": 10, "eval_every": 0},
         "bootstrap": conf["bootstrap"],
     }
@@ -616,6 +621,12 @@ def check(conf, source="adapt conf"):
     if conf["train"]["minutes"] is not None:
         number(conf["train"]["minutes"], "train.minutes", source, above=0)
     number(conf["train"]["positive_min_conf"], "train.positive_min_conf", source, minimum=0, maximum=1)
+    lr_scale = conf["train"]["lr_scale"]
+    if not isinstance(lr_scale, dict) or not all(isinstance(prefix, str) and prefix for prefix in lr_scale):
+        raise config_io.ConfigError(f"{source}: 'train.lr_scale' must map parameter-name prefixes to factors, got "
+                                    f"{lr_scale!r}.")
+    for prefix, factor in lr_scale.items():
+        number(factor, f"train.lr_scale[{prefix!r}]", source, minimum=0)
     if conf["train"]["loss"] not in SUPERVISIONS:
         raise config_io.ConfigError(f"{source}: 'train.loss' must be one of {sorted(SUPERVISIONS)}, got "
                                     f"{conf['train']['loss']!r}.")
@@ -641,7 +652,7 @@ def main(conf, image_dir, output, pairs=None, model=None, eval_model=None, eval_
     """
     start = time.perf_counter()
     overrides = confs[conf] if isinstance(conf, str) else conf
-    conf = config_io.merge(confs["default"], overrides, "adapt conf")
+    conf = config_io.merge(confs["default"], overrides, "adapt conf", OPEN_KEYS)
     check(conf)
     given = overrides.get("train") or {}
     if given.get("minutes") is not None and "steps" in given:

@@ -171,6 +171,7 @@ def check_values(conf, source):
     number(loss["lambda"], "loss.lambda", minimum=0, maximum=1)
     number(loss["theta"], "loss.theta", above=0)
     number(loss["fine_scale"], "loss.fine_scale", above=0)
+    number(loss["positive_min_conf"], "loss.positive_min_conf", minimum=0, maximum=1)
     check_segment_and_band(loss, source)
     check_sparse(conf, source)
     if data["image_size"] is not None:
