@@ -230,6 +230,21 @@ def test_torchrun_shards_the_supervision_and_trains_two_ranks_in_sync(indoor_320
     assert (output / "model.pt").stat().st_mtime_ns >= written
 
 
+def test_lr_scale_reaches_the_fine_tuning_not_the_control_and_bad_factors_are_refused(tmp_path):
+    """train.lr_scale: its prefixes are the user's (parameter names), the fine-tuning's optimizer gets them, the
+    BatchNorm-only control (no weight update) none; a negative factor or an empty prefix is refused naming it."""
+    scaled = {"train": {"train_only": ["loftr_coarse.", "backbone.block5."], "lr_scale": {"backbone.": 0.03}}}
+    conf = adapt.resolve(adapt.config_io.merge(adapt.confs["default"], scaled, open_keys=adapt.OPEN_KEYS), None, None)
+    assert adapt.finetune_config(conf, tmp_path, tmp_path, [320, 256], "weights")["optim"]["lr_scale"] == \
+        {"backbone.": 0.03}
+    assert adapt.finetune_config(conf, tmp_path, tmp_path, [320, 256], "batchnorm")["optim"]["lr_scale"] == {}
+    with pytest.raises(ConfigError, match=r"'train\.lr_scale\['backbone\.'\]' must be .*got -1"):
+        adapt.check(adapt.config_io.merge(conf, {"train": {"lr_scale": {"backbone.": -1}}},
+                                          open_keys=adapt.OPEN_KEYS))
+    with pytest.raises(ConfigError, match=r"'train\.lr_scale' must map parameter-name prefixes to factors"):
+        adapt.check(adapt.config_io.merge(conf, {"train": {"lr_scale": {"": 0.5}}}, open_keys=adapt.OPEN_KEYS))
+
+
 def test_rounds_re_estimate_f_with_the_student_at_the_teachers_size(tmp_path):
     """--rounds R: the student re-estimates F R - 1 times, matching at the teacher's long side as the first round
     did, not at its conf's run size (960), which would make every later round's F another protocol's; refused
