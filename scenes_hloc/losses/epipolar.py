@@ -29,7 +29,8 @@ defaults = {
     "theta": math.sqrt(2),  # on-line radius in half cell widths: the line passes through the cell
     "argmax": True,  # False = the whole line is positive (the paper's diverging ablation)
     # a row whose best on-line confidence is below this gets no positive, and its on-line cells no negative (0: every
-    # row, the paper): cells whose match is occluded or out of view are not taught a match along their line
+    # row, the paper): cells whose match is occluded or out of view are not taught a match along their line. At 0.1
+    # and 0.01 the demo's students passed more matches at a lower inlier ratio (docs/demo.md)
     "positive_min_conf": 0.0,
     "coarse_loss": "bce",  # 'bce' (MatchFormer in the paper) or 'focal' (LoFTR sparse focal, ASpanFormer)
     "focal_alpha": 0.25,

@@ -111,8 +111,8 @@ confs = {
     },
 }
 
-# what a folder did for a key that its record lacks (added since): the default, except where the default changed
 OPEN_KEYS = ("train.lr_scale",)  # sections whose keys are the user's (parameter-name prefixes)
+# what a folder did for a key that its record lacks (added since): the default, except where the default changed
 RECORD_DEFAULTS = config_io.merge(confs["default"], {"guard": {"score": "inliers"},
                                                     "train": {"train_only": None, "crop": None}},
                                   "adapt record defaults")
