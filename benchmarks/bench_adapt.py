@@ -28,11 +28,11 @@ the collections settings are chosen on, never those a result is reported on; the
 --output as measurements (class-b photographs never train weights that are shipped; ``--licence-class a`` keeps
 the scenes that may also be adaptation targets of shipped weights). Every axis option takes several values and the
 grid is their product (an axis not given: ``adapt``'s default; --train-only and --lr-scale apply to every setting),
-each setting run for every scene and every --train-seeds seed. Per setting, a table: per scene the AUC@10 of the base, the BatchNorm-only control and the
-adapted output (the guard's choice: the base where it kept it) as mean ± std over the seeds, the teacher's where it
-is not the base, and the per-seed gains of the output and of the control over the base. A run's summary is kept in
-``--output/SCENE/SETTING/seed-S/result.json`` beside its adapt folder: a rerun reads it back, and a run killed
-midway resumes in its adapt folder.
+each setting run for every scene and every --train-seeds seed. Per setting, a table: per scene the AUC@10 of the
+base, the BatchNorm-only control and the adapted output (the guard's choice: the base where it kept it) as mean ±
+std over the seeds, the teacher's where it is not the base, and the per-seed gains of the output and of the control
+over the base. A run's summary is kept in ``--output/SCENE/SETTING/seed-S/result.json`` beside its adapt folder: a
+rerun reads it back, and a run killed midway resumes in its adapt folder.
 """
 import argparse
 import itertools
