@@ -1,11 +1,12 @@
 """Does ``adapt``'s guard keep the better model? Its choices under each reference F, checked against ground truth.
 
     python benchmarks/bench_guard.py --model SPARSE RUN [RUN ...] [--references teacher sift ...]
-                                     [--max-pairs N] [--output outputs/bench_guard]
+                                     [--max-pairs N] [--long-side PX] [--output outputs/bench_guard]
 
 RUN is an ``adapt`` output folder of images that the COLMAP model SPARSE poses (the folders of
 ``benchmarks/bench_adapt.py --split val``, with its ``drone_seed-S_x2/sparse``, or ``drone_bare_seed-S_x2/sparse``
-with ``--domain synth_drone_bare``). The guard scores a candidate's matches against a reference F
+with ``--domain synth_drone_bare``; a demo run's ``OUTPUT/adapt`` with ``OUTPUT/data/place/sparse`` and
+``--long-side 640``). The guard scores a candidate's matches against a reference F
 (``evaluate.agreement_row``, inliers within ``guard.threshold`` px) over the first ``guard.max_pairs`` held-out
 pairs that the reference supervises (``--max-pairs``: another number, 0 all of them), and keeps a fine-tuned
 checkpoint only where it beats the base. Each RUN's base, its last checkpoint (``runs/adapted/last.pt``) and its
@@ -38,7 +39,7 @@ from scenes_hloc.io.colmap import posed_images, read_model
 from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.io.supervision import read_supervision
 from scenes_hloc.models.checkpoint import read_checkpoint
-from scenes_hloc.pipelines import adapt
+from scenes_hloc.pipelines import adapt, adapt_demo
 from scenes_hloc.training import bootstrap
 
 SCORES = ("inliers", "median_error_px", "fit_uncertainty_px")  # the guard's candidate scores
@@ -92,6 +93,8 @@ def main():
     parser.add_argument("--max-pairs", type=int, help="held-out pairs scored (default: the run's guard.max_pairs; "
                         "0: every supervised one)")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_guard"))
+    parser.add_argument("--long-side", type=int, help="the candidates match at this long side (the demo's runs: "
+                        "640, its matching size; default: the base conf's run size)")
     args = parser.parse_args()
     args.output.mkdir(parents=True, exist_ok=True)
     images = posed_images(read_model(args.model), args.model)
@@ -116,9 +119,10 @@ def main():
         if steps["best"] not in (0, steps["last"]):  # the guard kept an intermediate checkpoint
             candidates["best"] = adapted / "best.pt"
         candidates = {row: str(weights) for row, weights in candidates.items() if Path(weights).exists()}
-        matches = {row: held_out_matches(conf["base"]["conf"], weights, image_dir, pairs,
-                                         args.output / f"{run.name}_matches-{row}.npz")
-                   for row, weights in candidates.items()}
+        with adapt_demo.run_size(conf["base"]["conf"], args.long_side):
+            matches = {row: held_out_matches(conf["base"]["conf"], weights, image_dir, pairs,
+                                             args.output / f"{run.name}_matches-{row}.npz")
+                       for row, weights in candidates.items()}
         pose = {row: evaluate.summarize([evaluate.evaluate_matches(*matches[row][pair], images[pair[0]],
                                                                    images[pair[1]]) for pair in pairs])
                 for row in candidates}

@@ -72,6 +72,15 @@ def test_demo_adapts_scores_reconstructs_and_reads_back(tmp_path, stand_in_adapt
     # another setting into the same folder is refused, naming it
     with pytest.raises(ConfigError, match="eval_pairs"):
         adapt_demo.main(tmp_path, {**SMALL, "eval_pairs": 5})
+    # a folder recorded before an adapt option existed reads back (the option at its default, now recorded), another
+    # value is refused
+    record = tmp_path / "demo-config.json"
+    older = json.loads(record.read_text())
+    del older["adapt"]["train"]["positive_min_conf"]
+    record.write_text(json.dumps(older))
+    assert adapt_demo.main(tmp_path, {**SMALL, "split": "val", "report": False})["rows"] == val["rows"]
+    with pytest.raises(ConfigError, match=r"adapt\.train\.positive_min_conf: 0\.0 -> 0\.1"):
+        adapt_demo.main(tmp_path, {**SMALL, "adapt": {"train": {"positive_min_conf": 0.1}}})
 
 
 def test_run_size_restores_the_registry_after_an_error():

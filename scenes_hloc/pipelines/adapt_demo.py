@@ -174,7 +174,7 @@ def main(output=None, overrides=None):
     {"seed": 12, "split": "val", "adapt": {"train": {"steps": 200}}}); returns {"conf", "rows", "gains",
     "selected", "minutes"}. An output folder keeps the settings it was made with: others are refused."""
     start = time.perf_counter()
-    settings = config_io.merge(conf, overrides, "demo overrides")
+    settings = config_io.merge(conf, overrides, "demo overrides", [f"adapt.{key}" for key in adapt.OPEN_KEYS])
     for key in ("images", "eval_images", "eval_pairs"):
         config_io.check_number(settings[key], key, "demo overrides", integer=True, minimum=8 if key == "images" else 2)
     if settings["split"] not in ("test", "val"):
@@ -184,8 +184,10 @@ def main(output=None, overrides=None):
     logger.info("Demo output in %s", output)
     recorded = output / "demo-config.json"
     current = json.loads(json.dumps(settings))
-    if recorded.exists():  # the split only chooses the scored pairs, and report only adds pictures and SfM
-        config_io.check_unchanged(json.loads(recorded.read_text()), current, str(recorded), ignore=("split", "report"))
+    if recorded.exists():  # the split only chooses the scored pairs, and report only adds pictures and SfM; a key the
+        # record lacks at today's default is an option added since (its folder ran without it)
+        config_io.check_unchanged(json.loads(recorded.read_text()), current, str(recorded), ignore=("split", "report"),
+                                  defaults=conf)
     with atomic_write(recorded) as tmp:
         tmp.write_text(json.dumps(current, indent=1))
 
