@@ -135,6 +135,15 @@ def check_number(value, key, source, integer=False, minimum=None, maximum=None, 
                           f"got {value!r}{hint}.")
 
 
+def check_prefix_factors(value, key, source):
+    """Raise a ConfigError naming ``source`` and ``key`` unless ``value`` maps non-empty parameter-name prefixes to
+    factors >= 0 (an lr scale)."""
+    if not isinstance(value, dict) or not all(isinstance(prefix, str) and prefix for prefix in value):
+        raise ConfigError(f"{source}: '{key}' must map parameter-name prefixes to factors, got {value!r}.")
+    for prefix, factor in value.items():
+        check_number(factor, f"{key}[{prefix!r}]", source, minimum=0)
+
+
 def _expected(integer, minimum, maximum, above):
     bounds = [f">= {minimum}" if minimum is not None else None, f"> {above}" if above is not None else None,
               f"<= {maximum}" if maximum is not None else None]

@@ -621,12 +621,7 @@ def check(conf, source="adapt conf"):
     if conf["train"]["minutes"] is not None:
         number(conf["train"]["minutes"], "train.minutes", source, above=0)
     number(conf["train"]["positive_min_conf"], "train.positive_min_conf", source, minimum=0, maximum=1)
-    lr_scale = conf["train"]["lr_scale"]
-    if not isinstance(lr_scale, dict) or not all(isinstance(prefix, str) and prefix for prefix in lr_scale):
-        raise config_io.ConfigError(f"{source}: 'train.lr_scale' must map parameter-name prefixes to factors, got "
-                                    f"{lr_scale!r}.")
-    for prefix, factor in lr_scale.items():
-        number(factor, f"train.lr_scale[{prefix!r}]", source, minimum=0)
+    config_io.check_prefix_factors(conf["train"]["lr_scale"], "train.lr_scale", source)
     if conf["train"]["loss"] not in SUPERVISIONS:
         raise config_io.ConfigError(f"{source}: 'train.loss' must be one of {sorted(SUPERVISIONS)}, got "
                                     f"{conf['train']['loss']!r}.")

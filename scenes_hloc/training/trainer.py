@@ -153,11 +153,7 @@ def check_values(conf, source):
                                             or not all(isinstance(p, str) and p for p in optim["train_only"])):
         raise config_io.ConfigError(f"{source}: 'optim.train_only' must be null or a list of parameter-name prefixes, "
                                     f"got {optim['train_only']!r}.")
-    if not isinstance(optim["lr_scale"], dict) or not all(isinstance(p, str) and p for p in optim["lr_scale"]):
-        raise config_io.ConfigError(f"{source}: 'optim.lr_scale' must map parameter-name prefixes to factors, "
-                                    f"got {optim['lr_scale']!r}.")
-    for prefix, factor in optim["lr_scale"].items():
-        number(factor, f"optim.lr_scale[{prefix!r}]", minimum=0)
+    config_io.check_prefix_factors(optim["lr_scale"], "optim.lr_scale", source)
     if not isinstance(optim["betas"], list) or len(optim["betas"]) != 2:
         raise config_io.ConfigError(f"{source}: 'optim.betas' must be two numbers, got {optim['betas']!r}.")
     for index, beta in enumerate(optim["betas"]):
