@@ -250,8 +250,9 @@ def coarse_epipolar_loss(conf_matrix, target, rows, conf=None, on_line=None):
         # a row's sum −Σ_j log(1 − p_j) − Σ_targets [log p − log(1 − p)]: one pass over the [N, L, S] entries
         # instead of an entry-wise mix of both logs (training at 640×480 spends seconds in such passes)
         negatives = torch.log1p(-p)
-        if on_line is not None:
-            negatives = negatives.masked_fill(on_line & ~target.any(-1, keepdim=True), 0.0)
+        unlabelled = rows & ~target.any(-1) if on_line is not None else None
+        if unlabelled is not None and unlabelled.any():  # none with the paper's loss: no [N, L, S] pass to make
+            negatives = negatives.masked_fill(on_line & unlabelled[..., None], 0.0)
         negatives = negatives.sum(-1)[rows].sum()
         positives = p[target & rows[..., None]]
         return -(negatives + (positives.log() - torch.log1p(-positives)).sum()) / rows.sum()
