@@ -24,6 +24,7 @@ ARCHITECTURES = {
     "aspanformer": "scenes_hloc.models.aspanformer",
     "loftr": "scenes_hloc.models.loftr",
     "xfeat_loftr": "scenes_hloc.models.xfeat_loftr",
+    "aliked_loftr": "scenes_hloc.models.aliked_loftr",
 }
 # sparse matchers SCENES fine-tunes too (LightGlue on its frozen detector: losses.keypoint_epipolar)
 SPARSE_TRAINABLE = ("disk+lightglue", "aliked+lightglue")

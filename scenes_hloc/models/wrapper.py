@@ -70,9 +70,9 @@ class LoFTRFamilyNetwork(nn.Module):
     """A LoFTR-style network: coarse matches at ``coarse_stride`` px, image1's points refined by the
     expectation over a ``window`` x ``window`` patch of a fine map of ``fine_stride`` px.
 
-    forward(data) takes image0, image1 [N, 1, H, W] (optional coarse masks mask0, mask1 [N, Hc, Wc]) and adds
-    LoFTR's data-dict keys (conf_matrix, b_ids, i_ids, j_ids, m_bids, mkpts0_c, mkpts1_c, mconf, W, expec_f,
-    mkpts0_f, mkpts1_f, ...).
+    forward(data) takes image0, image1 [N, 1, H, W] (or [N, 3, H, W] for a network on colour features; optional
+    coarse masks mask0, mask1 [N, Hc, Wc]) and adds LoFTR's data-dict keys (conf_matrix, b_ids, i_ids, j_ids,
+    m_bids, mkpts0_c, mkpts1_c, mconf, W, expec_f, mkpts0_f, mkpts1_f, ...).
     """
 
     coarse_stride = 8
@@ -155,7 +155,7 @@ def to_grayscale(image):
 
 
 def fit_to_multiple(image, multiple=8, min_long_side=None):
-    """Resize [N, 1, H, W] to multiples of ``multiple``: down (area filter) if needed, or first up
+    """Resize [N, C, H, W] to multiples of ``multiple``: down (area filter) if needed, or first up
     (bilinear) so that the long side is at least ``min_long_side`` when that is given.
 
     Returns (image, (sx, sy)) with s = original size / new size per axis.
@@ -210,6 +210,7 @@ class DetectorFreeMatcher(nn.Module):
         "precision": "fp32",      # "fp32": exact (official math); "bf16": fast (bfloat16 autocast)
     }
     network_options = ()  # conf keys passed on to build_network
+    grayscale = True  # the network takes grey images (converted here); False: the images as given (RGB)
 
     def __init__(self, conf):
         super().__init__()
@@ -228,7 +229,7 @@ class DetectorFreeMatcher(nn.Module):
         self.net.eval()
 
     def fit(self, image0, image1):
-        """(network input dict, (scale0, scale1)) for grayscale [1, 1, H, W] images; scale = original / fitted."""
+        """(network input dict, (scale0, scale1)) for [1, C, H, W] images; scale = original / fitted."""
         raise NotImplementedError
 
     @torch.inference_mode()
@@ -239,7 +240,8 @@ class DetectorFreeMatcher(nn.Module):
         the top-left pixel's centre) and scores [M]. Matches whose points fall outside their image
         (refinement can leave it at the border, padding can hold some) are dropped.
         """
-        images = [to_grayscale(data["image1"]), to_grayscale(data["image0"])]
+        images = [data["image1"], data["image0"]]
+        images = [to_grayscale(image) for image in images] if self.grayscale else images
         sizes = [tuple(image.shape[2:]) for image in images]
         net_input, (scale0, scale1) = self.fit(*images)
         with precision_context(self.conf["precision"], net_input["image0"].device):

@@ -305,11 +305,13 @@ def build_datasets(conf, bootstrap_files=None):
             raise config_io.ConfigError(
                 f"data.train[{index}]: 'loss.segment' with bootstrap supervision recovers the pose behind F with the "
                 f"collection's intrinsics, and its COLMAP model {model} does not exist.")
+        # the images as the matcher's conf reads them: grey, or colour for the networks on colour features
+        grayscale = get_conf(conf["model"]["conf"])["preprocessing"].get("grayscale", True)
         datasets.append(PairDataset(root / spec["images"], pairs, spec["supervision"],
                                     model=model if reads_model else None,
                                     bootstrap=supervision_file, depth_root=root,
                                     pose_noise_deg=spec["pose_noise_deg"], seed=conf["seed"],
-                                    grayscale=not is_sparse_trainable(conf["model"]["conf"]), **size))
+                                    grayscale=grayscale, **size))
         missing = datasets[-1].pairs_without_inliers
         if (loss["band"] == "propagated" or loss["segment"]) and missing:
             raise config_io.ConfigError(
