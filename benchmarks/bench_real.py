@@ -18,7 +18,7 @@ A ``--confs`` entry ``CONF@R`` is the conf matching at a long side of R (its ``p
 ``CONF@R:U`` also upsamples images whose long side is below U to U (``model.min_long_side``): the sizes a conf's
 own are chosen from, each a row of its own. An entry of the package's own matchers may end in ``,KEY=VALUE``
 model-conf settings (YAML values), as ``scenes,match_threshold=0.1``: a setting of the shipped network measured
-beside it.
+beside it. Any entry may hold ``,grey``: the photographs read in grey (as a grey camera's), which every conf takes.
 Scores come from ``scenes_hloc.evaluate.main`` (essential-matrix RANSAC at 0.5 px, AUC of the pose error,
 precision at 5e-4 in normalised coordinates); a conf's scores on a collection are kept in
 ``--output/COLLECTION/scores/CONF.json`` and read back on a rerun with the same ``--weights`` on the same install
@@ -41,6 +41,7 @@ from scenes_hloc.io.pairs import parse_pairs
 from scenes_hloc.models import ARCHITECTURES, architecture, confs
 from scenes_hloc.viz import plot_bars
 
+GREY = "grey"  # the --confs setting of reading the images in grey
 DEFAULT_CONFS = ["sift", "scenes", "scenes_real", "scenes_photo", "scenes_base", "scenes_synth_drone", "xfeat",
                  "xfeat+lighterglue", "disk+lightglue", "aliked+lightglue"]
 
@@ -54,7 +55,7 @@ def collection(folder, images=None, model=None, pairs=None, scores=None):
 
 def sized_conf(entry):
     """(registry name, conf) of a ``--confs`` entry: ``CONF``, ``CONF@R`` or ``CONF@R:U`` (R, U: long sides in px),
-    then any ``,KEY=VALUE`` model-conf settings (see the module's doc)."""
+    then ``,grey`` (the images read in grey) and any ``,KEY=VALUE`` model-conf settings (see the module's doc)."""
     head, *settings = entry.split(",")
     name, _, size = head.partition("@")
     conf = copy.deepcopy(confs[name]) if name in confs else None
@@ -66,6 +67,9 @@ def sized_conf(entry):
         conf["preprocessing"]["resize_max"] = int(resize_max)
         if min_long_side:
             conf["model"]["min_long_side"] = int(min_long_side)
+    if GREY in settings:
+        settings.remove(GREY)
+        conf["preprocessing"]["grayscale"] = True
     if settings and conf["model"]["name"] not in ARCHITECTURES:
         raise SystemExit(f"--confs '{entry}': ,KEY=VALUE settings apply to the package's own matchers only")
     keys = set(architecture(conf["model"]["name"]).Matcher.default_conf) if settings else set()

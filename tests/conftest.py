@@ -17,9 +17,11 @@ def indoor_320(tmp_path_factory):
 
 @pytest.fixture
 def fast_base(monkeypatch):
-    """The shipped models at the 320x240 renders' size instead of their confs' 960 or 1024 long side (a ninth of
-    the pixels or less) for tests of the plumbing around their matches, not of their accuracy."""
-    for name in ("scenes", "scenes_xfeat", "scenes_base", "scenes_photo", "scenes_real", "scenes_more_photos"):
+    """The shipped models at the 320x240 renders' size instead of the 960 or 1024 long side their confs upsample to
+    (a ninth of the pixels or less; ALIKED-LoFTR's conf matches the renders at their size anyway) for tests of the
+    plumbing around their matches, not of their accuracy."""
+    for name in ("scenes", "scenes_aliked", "scenes_xfeat", "scenes_base", "scenes_photo", "scenes_real",
+                 "scenes_more_photos"):
         monkeypatch.setitem(models.confs[name]["model"], "min_long_side", 320)
 
 

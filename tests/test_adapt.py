@@ -168,7 +168,7 @@ def test_a_finetune_runs_folder_is_refused_naming_what_adapt_does_not_write(indo
 def test_a_wrong_base_checkpoint_is_refused_before_the_retrieval(indoor_320, tmp_path):
     torch.save({"layer.weight": torch.zeros(2, 2)}, tmp_path / "other.pt")
     output = tmp_path / "out"
-    with pytest.raises(CheckpointError, match=r"other\.pt (does not match|is not XFeat's released)"):
+    with pytest.raises(CheckpointError, match=r"other\.pt (does not match|is not \w+'s released)"):
         adapt.main({**SMALL, "base": {"conf": "scenes", "weights": str(tmp_path / "other.pt")}}, indoor_320 / "images",
                    output)
     assert not output.exists()

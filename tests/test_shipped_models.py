@@ -4,7 +4,7 @@ from pathlib import Path
 import torch
 
 from scenes_hloc.models import PACKAGED_WEIGHTS, confs, load_model
-from scenes_hloc.models import xfeat_loftr
+from scenes_hloc.models import aliked_loftr, xfeat_loftr
 from scenes_hloc.models.checkpoint import read_checkpoint
 
 
@@ -52,3 +52,17 @@ def test_the_shipped_xfeat_loftr_is_xfeats_release_with_identity_transformer_lay
     if released is not None:  # the peers extra: the file it was made from
         expected = xfeat_loftr.from_released(torch.load(released, map_location="cpu", weights_only=True))
         assert expected and all(torch.equal(state[k], v) for k, v in expected.items())
+
+
+def test_the_shipped_aliked_loftr_is_alikeds_release_with_identity_transformer_layers():
+    """scenes_aliked (the default) is ALIKED-LoFTR lt4 at its start: every transformer layer's output gain at zero,
+    on ALIKED-n16's released network, so it needs no extra to match."""
+    state, header = read_checkpoint(confs["scenes_aliked"]["model"]["weights"])
+    assert (header["arch"], header["variant"], header["meta"]["steps"]) == ("aliked_loftr", "lt4", 0)
+    assert confs["scenes"] == confs["scenes_aliked"]
+    gains = [k for k in state if k.startswith("loftr_coarse.") and k.endswith("norm2.weight")]
+    assert len(gains) == 8 and all(not state[k].any() for k in gains)
+    released = aliked_loftr.released_file()
+    if released is not None:  # the peers extra: the file it was made from
+        expected = torch.load(released, map_location="cpu", weights_only=True)
+        assert expected and all(torch.equal(state["backbone.aliked." + k], v) for k, v in expected.items())

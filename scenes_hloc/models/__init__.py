@@ -130,10 +130,16 @@ confs = {
 # smaller images upsampled to it, chosen on the validation scenes) with the shipped checkpoint
 confs["scenes_xfeat"] = copy.deepcopy(architecture("xfeat_loftr").CONFS["xfeat_loftr_lt4"])
 confs["scenes_xfeat"]["model"]["weights"] = str(PACKAGED_WEIGHTS / "scenes_xfeat.pt")
+# ALIKED-LoFTR lt4 at its start: ALIKED-n16's released network (BSD-3-Clause, see NOTICE) with every transformer
+# layer at the identity, so it matches as ALIKED's dense matching of a point per cell; its registry conf (RGB, long
+# side 640) with the shipped checkpoint
+confs["scenes_aliked"] = copy.deepcopy(architecture("aliked_loftr").CONFS["aliked_loftr_lt4"])
+confs["scenes_aliked"]["model"]["weights"] = str(PACKAGED_WEIGHTS / "scenes_aliked.pt")
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
-# fine-tune; scenes_xfeat by the rule set before its runs (mean validation AUC@10 on the real multi-view scenes
-# against scenes_more_photos, docs/pretrained_default.md)
-confs["scenes"] = copy.deepcopy(confs["scenes_xfeat"])
+# fine-tune; scenes_aliked by the rules set before their runs (mean validation AUC@10 on the real multi-view scenes:
+# scenes_xfeat above scenes_more_photos, then scenes_aliked 87.2 above scenes_xfeat's 84.1 in less time a pair than
+# aliked+lightglue, docs/pretrained_default.md)
+confs["scenes"] = copy.deepcopy(confs["scenes_aliked"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:
