@@ -55,11 +55,10 @@ def test_the_shipped_xfeat_loftr_is_xfeats_release_with_identity_transformer_lay
 
 
 def test_the_shipped_aliked_loftr_is_alikeds_release_with_identity_transformer_layers():
-    """scenes_aliked (the default) is ALIKED-LoFTR lt4 at its start: every transformer layer's output gain at zero,
-    on ALIKED-n16's released network, so it needs no extra to match."""
+    """scenes_aliked is ALIKED-LoFTR lt4 at its start: every transformer layer's output gain at zero, on ALIKED-n16's
+    released network, so it needs no extra to match."""
     state, header = read_checkpoint(confs["scenes_aliked"]["model"]["weights"])
     assert (header["arch"], header["variant"], header["meta"]["steps"]) == ("aliked_loftr", "lt4", 0)
-    assert confs["scenes"] == confs["scenes_aliked"]
     gains = [k for k in state if k.startswith("loftr_coarse.") and k.endswith("norm2.weight")]
     assert len(gains) == 8 and all(not state[k].any() for k in gains)
     released = aliked_loftr.released_file()

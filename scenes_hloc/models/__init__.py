@@ -136,10 +136,10 @@ confs["scenes_xfeat"]["model"]["weights"] = str(PACKAGED_WEIGHTS / "scenes_xfeat
 confs["scenes_aliked"] = copy.deepcopy(architecture("aliked_loftr").CONFS["aliked_loftr_lt4"])
 confs["scenes_aliked"]["model"]["weights"] = str(PACKAGED_WEIGHTS / "scenes_aliked.pt")
 # the default, for everyone who writes conf='scenes': the most general model the package has, never one domain's
-# fine-tune; scenes_aliked by the rules set before their runs (mean validation AUC@10 on the real multi-view scenes:
-# scenes_xfeat above scenes_more_photos, then scenes_aliked 87.2 above scenes_xfeat's 84.1 in less time a pair than
-# aliked+lightglue, docs/pretrained_default.md)
-confs["scenes"] = copy.deepcopy(confs["scenes_aliked"])
+# fine-tune; scenes_xfeat by the rules set before their runs (docs/pretrained_default.md): above scenes_more_photos on
+# the real multi-view scenes, then above scenes_aliked over every validation collection (73.2 against 72.9: ALIKED-LoFTR
+# leads the five real scenes, 87.2 against 84.1, and trails on the two rendered halls)
+confs["scenes"] = copy.deepcopy(confs["scenes_xfeat"])
 # every released variant of every architecture (official weights passed as model.weights), and the same conf
 # under ``scenes_<name>`` for its SCENES fine-tunes (pass the fine-tuned checkpoint as model.weights)
 for _arch in ARCHITECTURES:

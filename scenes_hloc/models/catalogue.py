@@ -21,12 +21,12 @@ OWN = {
     "scenes_synth_drone": ("scenes_base fine-tuned by the paper demo on one rendered hall: a specialist, long side 640",
                            "the rooms, then the rendered hall synth_drone (SCENES from poses)", "shipped"),
     "scenes_xfeat": ("XFeat-LoFTR lt4 at its start: XFeat's pretrained features, dense 1/8 matching and refinement, "
-                     "LoFTR's transformer at the identity, long side 1024, coarse threshold 0.1; the default before "
-                     "scenes_aliked",
+                     "LoFTR's transformer at the identity (what adapt trains), long side 1024, coarse threshold 0.1",
                      "XFeat's release (MegaDepth and COCO, its authors); no training here", "shipped"),
     "scenes_aliked": ("ALIKED-LoFTR lt4 at its start: a point per 8 x 8 cell where ALIKED's score peaks, its "
                       "descriptors matched by dual-softmax, LoFTR's transformer at the identity (what adapt trains), "
-                      "RGB, long side 640", "ALIKED's release (MegaDepth, its authors); no training here", "shipped"),
+                      "RGB, long side 640; the best on the real validation photographs, below scenes_xfeat on the "
+                      "rendered halls", "ALIKED's release (MegaDepth, its authors); no training here", "shipped"),
     "sift": ("OpenCV SIFT, mutual nearest neighbours and ratio test", "none (hand-crafted)", "none needed"),
     "disk+lightglue": ("peer baseline (the `peers` extra)", "its authors' release", "inside the extra's wheel"),
     "aliked+lightglue": ("peer baseline (the `peers` extra); adapt's stronger --teacher",
