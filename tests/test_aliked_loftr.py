@@ -10,6 +10,7 @@ import pytest
 import torch
 from skimage import data
 
+from scenes import shifted_pair_batch
 from scenes_hloc.matching import match_image_pair
 from scenes_hloc.models import get_conf, load_model
 from scenes_hloc.models.aliked_cells import cell_peaks
@@ -113,16 +114,7 @@ def test_epipolar_losses_train_the_transformer_through_the_contract(shifted_pair
     network, _ = build_network("lt4", RELEASED)
     trained = restrict_training(network, ["loftr_coarse.", "coarse_matching."])
     images = [torch.from_numpy(image).float().permute(2, 0, 1)[None] / 255 for image in shifted_pair]
-    direction = np.append(SHIFT / np.linalg.norm(SHIFT), 0.0)
-    skew = np.array([[0, -direction[2], direction[1]], [direction[2], 0, -direction[0]],
-                     [-direction[1], direction[0], 0]])
-    identity_pose = torch.eye(3)[None]
-    batch = {"image0": images[0], "image1": images[1], "mask0": torch.ones(1, 480, 640, dtype=torch.bool),
-             "mask1": torch.ones(1, 480, 640, dtype=torch.bool), "epipolar": torch.ones(1),
-             "F": torch.from_numpy(skew).float()[None], "has_depth": torch.zeros(1), "has_matches": torch.zeros(1),
-             "K0": identity_pose, "K1": identity_pose, "R_supervision": identity_pose,
-             "t_supervision": torch.from_numpy(direction).float()[None], "bootstrapped": torch.zeros(1),
-             "F_directions": torch.zeros(1, 0, 3)}
+    batch = shifted_pair_batch(*images, SHIFT)
     network.train()
     loss, terms = training_loss(network, batch, defaults["loss"], torch.autocast("cpu", enabled=False))
     loss.backward()

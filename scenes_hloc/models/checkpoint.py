@@ -161,6 +161,16 @@ def load_weights(model, path, arch, variant, candidates=None, ignore=(), optiona
     return header
 
 
+def load_release_or_checkpoint(network, path, arch, variant, load_released):
+    """Load ``path`` into a network on pretrained features: a package checkpoint strictly (returns its header), or
+    the features' released state dict through ``load_released(network, state, path)`` (returns None)."""
+    state, header = read_checkpoint(path)
+    if header:
+        return load_weights(network, path, arch, variant)
+    load_released(network, state, path)
+    return None
+
+
 def checkpoint_payload(model, arch, variant, config=None, meta=None):
     """The package-format dict of ``model``'s weights (callers may add keys, e.g. optimizer state)."""
     return {

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import CheckpointError, load_weights, read_checkpoint
+from .checkpoint import CheckpointError, load_release_or_checkpoint
 from .coarse_matching import CoarseMatching
 from .loftr_transformer import LocalFeatureTransformer
 from .wrapper import FitEachMatcher, LoFTRFamilyNetwork
@@ -119,11 +119,7 @@ def build_network(variant, weights=None, match_threshold=MATCH_THRESHOLD, border
     weights = weights or released_file()
     if weights is None:
         raise ValueError(missing_weights_message(variant))
-    state, header = read_checkpoint(weights)
-    if header:
-        return network, load_weights(network, weights, ARCH, variant)
-    load_released(network, state, weights)
-    return network, None
+    return network, load_release_or_checkpoint(network, weights, ARCH, variant, load_released)
 
 
 class XFeatLoFTR(LoFTRFamilyNetwork):
