@@ -16,8 +16,8 @@ class CellPoints(nn.Module):
     def forward(self, points0, points1, data):
         """points0 [N, L, 2], points1 [N, S, 2]: each cell's point in input pixels.
 
-        Reads b_ids, i_ids, j_ids (M matches, training pads included), mkpts0_c, mkpts1_c (cell corners, times
-        scale where given) and mconf; writes expec_f [M, 3] = (x, y, 1) with x, y image1's point from its cell's
+        Reads b_ids, i_ids, j_ids (M matches, training pads included), hw1_c, mconf (the M' predicted matches,
+        ahead of the pads) and scale0, scale1 where given; writes expec_f [M, 3] = (x, y, 1) with x, y image1's point from its cell's
         corner less half the window, in units of half the window (so in [-1, 0.75]; a unit spread: there is no
         uncertainty to weigh by), mkpts0_f, mkpts1_f [M', 2] (pads dropped) and the window W.
         """

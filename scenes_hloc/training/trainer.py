@@ -293,6 +293,8 @@ def build_datasets(conf, bootstrap_files=None):
     size = {"image_size": conf["data"]["image_size"] if conf["data"]["resize_max"] is None else None,
             "resize_max": conf["data"]["resize_max"]}
     loss = conf["loss"]
+    # the images as the matcher's conf reads them: grey, or colour for the networks on colour features
+    grayscale = get_conf(conf["model"]["conf"])["preprocessing"].get("grayscale", True)
     datasets = []
     for index, spec in enumerate(conf["data"]["train"]):
         root = Path(spec["collection"])
@@ -305,8 +307,6 @@ def build_datasets(conf, bootstrap_files=None):
             raise config_io.ConfigError(
                 f"data.train[{index}]: 'loss.segment' with bootstrap supervision recovers the pose behind F with the "
                 f"collection's intrinsics, and its COLMAP model {model} does not exist.")
-        # the images as the matcher's conf reads them: grey, or colour for the networks on colour features
-        grayscale = get_conf(conf["model"]["conf"])["preprocessing"].get("grayscale", True)
         datasets.append(PairDataset(root / spec["images"], pairs, spec["supervision"],
                                     model=model if reads_model else None,
                                     bootstrap=supervision_file, depth_root=root,
