@@ -1,5 +1,5 @@
 """ALIKED-LoFTR: ALIKED's released weights load key for key into kornia's network, each cell's point is its score
-peak, an untrained transformer is the identity, colour reaches the network, a pixel shift is recovered in original
+peak refined as ALIKED's detector refines its peaks, an untrained transformer is the identity, colour reaches the network, a pixel shift is recovered in original
 pixels, the package checkpoint round-trips, and SCENES' epipolar losses train the transformer through the
 architecture contract."""
 import importlib.util
@@ -13,7 +13,7 @@ from skimage import data
 from scenes import shifted_pair_batch
 from scenes_hloc.matching import match_image_pair
 from scenes_hloc.models import get_conf, load_model
-from scenes_hloc.models.aliked_cells import cell_peaks
+from scenes_hloc.models.aliked_cells import cell_peaks, soft_argmax_refine
 from scenes_hloc.models.aliked_loftr import ARCH, build_network, released_file
 from scenes_hloc.models.checkpoint import CheckpointError, save_checkpoint
 
@@ -44,6 +44,17 @@ def test_each_cell_point_is_the_cells_score_peak():
             assert scores[b, 0, y, x] == scores[b, 0, row * 8:row * 8 + 8, column * 8:column * 8 + 8].max()
 
 
+def test_peaks_are_refined_as_alikeds_detector_refines_its_own():
+    from kornia.feature.aliked.aliked import DKD
+    from kornia.filters import gaussian_blur2d
+    scores = gaussian_blur2d(torch.rand(1, 1, 48, 64, generator=torch.Generator().manual_seed(0)), (7, 7), (1.5, 1.5))
+    scores = (scores - scores.min()) / (scores.max() - scores.min())
+    detector, extent = DKD(radius=2, top_k=0, scores_th=0.0), torch.tensor([63.0, 47.0])
+    integer, refined = ((detector(scores, sub_pixel=sub_pixel)[0][0] + 1) / 2 * extent for sub_pixel in (False, True))
+    assert len(integer) >= 20 and (refined - integer).abs().max() > 0.3
+    torch.testing.assert_close(soft_argmax_refine(scores, integer.round()[None])[0], refined, atol=1e-4, rtol=0)
+
+
 def test_backbone_is_alikeds_released_network():
     from kornia.feature import ALIKED
     reference = ALIKED("aliked-n16")
@@ -55,7 +66,7 @@ def test_backbone_is_alikeds_released_network():
         points, descriptors = network.eval().backbone(image)
         feature_map, score_map = reference.eval().extract_dense_map(image)
         expected, _ = reference.desc_head(feature_map, [points[0] / points.new_tensor([127, 95]) * 2 - 1])
-    torch.testing.assert_close(points, cell_peaks(score_map))
+    torch.testing.assert_close(points, soft_argmax_refine(score_map, cell_peaks(score_map)))
     torch.testing.assert_close(descriptors[0], expected[0], atol=1e-5, rtol=1e-4)
 
 

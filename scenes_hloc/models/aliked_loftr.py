@@ -1,7 +1,7 @@
 """ALIKED-LoFTR: a detector-free matcher on ALIKED's pretrained features, and the hloc matcher wrapper.
 
 ALIKED-n16 (trained at scale by its authors) gives every 8 x 8 cell a point, where its score map peaks inside the
-cell, and a 128-channel descriptor there (``aliked_cells``); LoFTR's coarse transformer (linear-attention self
+cell (at sub-pixel precision), and a 128-channel descriptor there (``aliked_cells``); LoFTR's coarse transformer (linear-attention self
 and cross layers) transforms the grid's descriptors; dual-softmax matching with a learnable temperature finds the
 coarse matches, which are the matches of their cells' points (``cell_points``). What SCENES trains here is the
 transformer and the temperature: the features themselves need no GPU-weeks.

@@ -1,5 +1,5 @@
 """The fine level of a coarse grid whose cells carry their own points (``aliked_cells``): a coarse match between
-two cells is the match of their points, which ALIKED's score map placed at pixel precision inside each cell.
+two cells is the match of their points, which ALIKED's score map placed at sub-pixel precision in each cell.
 
 Nothing here is learnt: the points come with the backbone's features, so SCENES' fine loss measures them but
 trains no weight, as with XFeat-LoFTR's frozen refinement.
@@ -18,7 +18,7 @@ class CellPoints(nn.Module):
 
         Reads b_ids, i_ids, j_ids (M matches, training pads included), hw1_c, mconf (the M' predicted matches,
         ahead of the pads) and scale0, scale1 where given; writes expec_f [M, 3] = (x, y, 1) with x, y image1's point from its cell's
-        corner less half the window, in units of half the window (so in [-1, 0.75]; a unit spread: there is no
+        corner less half the window, in units of half the window (in [-1.5, 1.25]: a refined point may sit up to 2 px outside its cell; a unit spread: there is no
         uncertainty to weigh by), mkpts0_f, mkpts1_f [M', 2] (pads dropped) and the window W.
         """
         b_ids, i_ids, j_ids = data["b_ids"], data["i_ids"], data["j_ids"]
