@@ -18,6 +18,7 @@ import torch
 
 # first: the package's import sets torch's huge-page switch, which torch reads at its first allocation (kornia's
 # import allocates; imported before it, ALIKED's forward measured twice as slow: scenes_hloc/memory.py)
+from scenes_hloc import memory
 from scenes_hloc.models import aliked_loftr, xfeat_loftr
 from scenes_hloc.models.peers import load_packaged_weights
 from kornia.feature import DISK  # noqa: E402 (after the package, above)
@@ -53,11 +54,12 @@ def main():
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = parser.parse_args()
+    policy = memory.apply_configured_policy()
     if args.threads:
         torch.set_num_threads(args.threads)
     width, height = args.size
     pair = torch.rand(2, 3, height, width, generator=torch.Generator().manual_seed(0))
-    print(f"\n{width} x {height}, {torch.get_num_threads()} threads, {args.repeats} repeats")
+    print(f"\n{width} x {height}, {torch.get_num_threads()} threads, {args.repeats} repeats, memory policy {policy}")
     print(f"{'backbone':<28} {'s / pair (median)':>18} {'range':>12}")
     with torch.no_grad():
         for name, (build, channels) in BACKBONES.items():
