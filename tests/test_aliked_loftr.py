@@ -1,7 +1,7 @@
 """ALIKED-LoFTR: ALIKED's released weights load key for key into kornia's network, each cell's point is its score
-peak refined as ALIKED's detector refines its peaks, an untrained transformer is the identity, colour reaches the network, a pixel shift is recovered in original
-pixels, the package checkpoint round-trips, and SCENES' epipolar losses train the transformer through the
-architecture contract."""
+peak refined as ALIKED's detector refines its own, an untrained transformer is the identity, colour reaches the
+network, a pixel shift is recovered in original pixels, the package checkpoint round-trips, and SCENES' epipolar
+losses train the transformer through the architecture contract."""
 import importlib.util
 
 import cv2

@@ -1,10 +1,10 @@
 """ALIKED-LoFTR: a detector-free matcher on ALIKED's pretrained features, and the hloc matcher wrapper.
 
 ALIKED-n16 (trained at scale by its authors) gives every 8 x 8 cell a point, where its score map peaks inside the
-cell (at sub-pixel precision), and a 128-channel descriptor there (``aliked_cells``); LoFTR's coarse transformer (linear-attention self
-and cross layers) transforms the grid's descriptors; dual-softmax matching with a learnable temperature finds the
-coarse matches, which are the matches of their cells' points (``cell_points``). What SCENES trains here is the
-transformer and the temperature: the features themselves need no GPU-weeks.
+cell (at sub-pixel precision), and a 128-channel descriptor there (``aliked_cells``); LoFTR's coarse transformer
+(linear-attention self and cross layers) transforms the grid's descriptors; dual-softmax matching with a
+learnable temperature finds the coarse matches, which are the matches of their cells' points (``cell_points``).
+What SCENES trains here is the transformer and the temperature: the features themselves need no GPU-weeks.
 
 As in XFeat-LoFTR, each transformer layer starts as the identity (its output LayerNorm's gain at zero), so the
 untrained network is ALIKED's dense matching with mutual nearest neighbours, and there is no position encoding.

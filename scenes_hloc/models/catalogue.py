@@ -26,7 +26,8 @@ OWN = {
     "scenes_aliked": ("ALIKED-LoFTR lt4 at its start: a point per 8 x 8 cell where ALIKED's score peaks, at "
                       "sub-pixel precision, its descriptors matched by dual-softmax, LoFTR's transformer at the "
                       "identity (what adapt trains), RGB, long side 640; the best on real photographs, below "
-                      "scenes_xfeat on the rendered halls and slower to adapt (the demo 14.5 min against 4.7)", "ALIKED's release (MegaDepth, its authors); no training here", "shipped"),
+                      "scenes_xfeat on the rendered halls and slower to adapt (the demo 14.5 min against 4.7)",
+                      "ALIKED's release (MegaDepth, its authors); no training here", "shipped"),
     "sift": ("OpenCV SIFT, mutual nearest neighbours and ratio test", "none (hand-crafted)", "none needed"),
     "disk+lightglue": ("peer baseline (the `peers` extra)", "its authors' release", "inside the extra's wheel"),
     "aliked+lightglue": ("peer baseline (the `peers` extra); adapt's stronger --teacher",

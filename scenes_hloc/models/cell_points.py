@@ -17,9 +17,10 @@ class CellPoints(nn.Module):
         """points0 [N, L, 2], points1 [N, S, 2]: each cell's point in input pixels.
 
         Reads b_ids, i_ids, j_ids (M matches, training pads included), hw1_c, mconf (the M' predicted matches,
-        ahead of the pads) and scale0, scale1 where given; writes expec_f [M, 3] = (x, y, 1) with x, y image1's point from its cell's
-        corner less half the window, in units of half the window (in [-1.5, 1.25]: a refined point may sit up to 2 px outside its cell; a unit spread: there is no
-        uncertainty to weigh by), mkpts0_f, mkpts1_f [M', 2] (pads dropped) and the window W.
+        ahead of the pads) and scale0, scale1 where given; writes expec_f [M, 3] = (x, y, 1) with x, y image1's
+        point from its cell's corner less half the window, in units of half the window (in [-1.5, 1.25]: a refined
+        point may sit up to 2 px outside its cell; a unit spread: there is no uncertainty to weigh by), mkpts0_f,
+        mkpts1_f [M', 2] (pads dropped) and the window W.
         """
         b_ids, i_ids, j_ids = data["b_ids"], data["i_ids"], data["j_ids"]
         data["W"] = WINDOW
