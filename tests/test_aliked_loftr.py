@@ -1,7 +1,7 @@
 """ALIKED-LoFTR: ALIKED's released weights load key for key into kornia's network, each cell's point is its score
-peak refined as ALIKED's detector refines its own, an untrained transformer is the identity, colour reaches the
-network, a pixel shift is recovered in original pixels, the package checkpoint round-trips, and SCENES' epipolar
-losses train the transformer through the architecture contract."""
+peak refined as ALIKED's detector refines its own, the map computed channels-last equals kornia's, an untrained
+transformer is the identity, colour reaches the network, a pixel shift is recovered in original pixels, the package
+checkpoint round-trips, and SCENES' epipolar losses train the transformer through the architecture contract."""
 import importlib.util
 
 import cv2
@@ -13,7 +13,7 @@ from skimage import data
 from scenes import shifted_pair_batch
 from scenes_hloc.matching import match_image_pair
 from scenes_hloc.models import get_conf, load_model
-from scenes_hloc.models.aliked_cells import cell_peaks, soft_argmax_refine
+from scenes_hloc.models.aliked_cells import cell_peaks, dense_map_channels_last, soft_argmax_refine
 from scenes_hloc.models.aliked_loftr import ARCH, build_network, released_file
 from scenes_hloc.models.checkpoint import CheckpointError, save_checkpoint
 
@@ -68,6 +68,20 @@ def test_backbone_is_alikeds_released_network():
         expected, _ = reference.desc_head(feature_map, [points[0] / points.new_tensor([127, 95]) * 2 - 1])
     torch.testing.assert_close(points, soft_argmax_refine(score_map, cell_peaks(score_map)))
     torch.testing.assert_close(descriptors[0], expected[0], atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("height, width", [(96, 128), (88, 120)])  # a multiple of ALIKED's 32, and one padded to it
+def test_channels_last_map_is_kornias(height, width):
+    from kornia.feature import ALIKED
+    aliked = ALIKED("aliked-n16").eval()
+    aliked.load_state_dict(torch.load(RELEASED, map_location="cpu", weights_only=True))
+    image = torch.rand(2, 3, height, width, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        expected, ours = aliked.extract_dense_map(image), dense_map_channels_last(aliked, image)
+    for a, b in zip(expected, ours):
+        assert b.shape == a.shape
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+    assert ours[0].stride(1) == 1  # each pixel's channels side by side (also in a crop), what SDDH reads fast
 
 
 def test_another_file_is_refused_naming_it(tmp_path):

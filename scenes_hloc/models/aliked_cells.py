@@ -11,6 +11,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from kornia.feature import ALIKED
+from kornia.feature.aliked.aliked import InputPadder
+
+# ALIKED's four stages downsample by 32 in all: kornia pads the image to a multiple of it (replicating the border)
+ALIKED_STRIDE = 32
 
 STRIDE = 8
 CHANNELS = 128  # aliked-n16's descriptor width
@@ -47,6 +51,30 @@ def soft_argmax_refine(score_map, points, radius=SOFT_RADIUS, temperature=SOFT_T
     return points + weights @ offsets
 
 
+def dense_map_channels_last(aliked, image):
+    """kornia's ``ALIKED.extract_dense_map`` (the same modules, padding and normalisation) with every activation in
+    the channels_last layout from the image on: image [N, 3, H, W] -> (feature_map [N, 128, H, W] of unit vectors,
+    channels_last strides; score_map [N, 1, H, W]).
+
+    Why: kornia's ``channels_last=True`` converts only the concatenated full-resolution map (a 128-channel copy of
+    every pixel) before normalising it; on the CPU that copy and the normalisation of a channel-major map are most of
+    the time after the convolutions. A 640 x 480 pair measured 0.50-0.53 s here against 0.68-1.15 s through
+    kornia's option (three interleaved runs, 2 threads), the values equal to 5e-7.
+    """
+    channels_last = torch.channels_last
+    padder = InputPadder(image.shape[-2], image.shape[-1], ALIKED_STRIDE)
+    x1 = aliked.block1(padder.pad(image).contiguous(memory_format=channels_last))
+    x2 = aliked.block2(aliked.pool2(x1))
+    x3 = aliked.block3(aliked.pool4(x2))
+    x4 = aliked.block4(aliked.pool4(x3))
+    levels = (aliked.gate(aliked.conv1(x1)), aliked.upsample2(aliked.gate(aliked.conv2(x2))),
+              aliked.upsample8(aliked.gate(aliked.conv3(x3))), aliked.upsample32(aliked.gate(aliked.conv4(x4))))
+    x1234 = torch.cat([level.contiguous(memory_format=channels_last) for level in levels], dim=1)
+    score_map = torch.sigmoid(aliked.score_head(x1234))
+    feature_map = F.normalize(x1234, p=2, dim=1)
+    return padder.unpad(feature_map), padder.unpad(score_map)
+
+
 class AlikedCells(nn.Module):
     """Image [N, C, H, W] in [0, 1] (C = 1 is repeated to RGB), H and W multiples of 8 -> (points [N, L, 2] in
     pixels, descriptors [N, L, 128] of unit length), L = H/8 * W/8 in row-major cell order.
@@ -64,8 +92,11 @@ class AlikedCells(nn.Module):
         if image.shape[1] == 1:
             image = image.expand(-1, 3, -1, -1)
         height, width = image.shape[2:]
-        # channels_last on the CPU: kornia's measured faster layout for the map's normalisation and the sampling
-        feature_map, score_map = self.aliked.extract_dense_map(image, channels_last=image.device.type == "cpu")
+        # channels_last on the CPU only: kornia measured it slower on CUDA (0.80-0.94x) and on MPS (its sampling)
+        if image.device.type == "cpu":
+            feature_map, score_map = dense_map_channels_last(self.aliked, image)
+        else:
+            feature_map, score_map = self.aliked.extract_dense_map(image)
         points = soft_argmax_refine(score_map, cell_peaks(score_map))
         # SDDH reads positions normalised to [-1, 1] over the pixel centres' extent
         extent = points.new_tensor([width - 1, height - 1])
