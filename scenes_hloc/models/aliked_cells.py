@@ -13,12 +13,11 @@ import torch.nn.functional as F
 from kornia.feature import ALIKED
 from kornia.feature.aliked.aliked import InputPadder
 
-# ALIKED's four stages downsample by 32 in all: kornia pads the image to a multiple of it (replicating the border)
-ALIKED_STRIDE = 32
-
 STRIDE = 8
 CHANNELS = 128  # aliked-n16's descriptor width
 VARIANT = "aliked-n16"
+# ALIKED's four stages downsample by 32 in all: kornia pads the image to a multiple of it (replicating the border)
+ALIKED_STRIDE = 32
 # ALIKED's own detector (DKD) refines its peaks by a soft-argmax of the score map over a 5 x 5 window at this
 # temperature: the sub-pixel positions its descriptors were trained at
 SOFT_RADIUS, SOFT_TEMPERATURE = 2, 0.1
@@ -58,8 +57,8 @@ def dense_map_channels_last(aliked, image):
 
     Why: kornia's ``channels_last=True`` converts only the concatenated full-resolution map (a 128-channel copy of
     every pixel) before normalising it; on the CPU that copy and the normalisation of a channel-major map are most of
-    the time after the convolutions. A 640 x 480 pair measured 0.50-0.53 s here against 0.68-1.15 s through
-    kornia's option (three interleaved runs, 2 threads), the values equal to 5e-7.
+    the time after the convolutions. The map of a 640 x 480 pair measured 0.50-0.53 s here against 0.68-1.15 s
+    through kornia's option (three interleaved runs, 2 threads), the values equal to 5e-7 (docs/speed.md).
     """
     channels_last = torch.channels_last
     padder = InputPadder(image.shape[-2], image.shape[-1], ALIKED_STRIDE)
