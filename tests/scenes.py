@@ -61,13 +61,12 @@ def shifted_pair_batch(image0, image1, shift):
     """A trainer batch of one pair [1, C, H, W] whose image0 point x is image1's x - ``shift`` (2 px values): the F of a
     pure translation along the shift's direction, epipolar supervision only."""
     import torch
-    direction = np.append(np.asarray(shift) / np.linalg.norm(shift), 0.0)
-    skew = np.array([[0, -direction[2], direction[1]], [direction[2], 0, -direction[0]],
-                     [-direction[1], direction[0], 0]])
+    from kornia.geometry.epipolar import cross_product_matrix
+    direction = torch.tensor([*(np.asarray(shift) / np.linalg.norm(shift)), 0.0])[None]
     identity_pose = torch.eye(3)[None]
     mask = torch.ones(1, *image0.shape[2:], dtype=torch.bool)
     return {"image0": image0, "image1": image1, "mask0": mask, "mask1": mask.clone(), "epipolar": torch.ones(1),
-            "F": torch.from_numpy(skew).float()[None], "has_depth": torch.zeros(1), "has_matches": torch.zeros(1),
+            "F": cross_product_matrix(direction), "has_depth": torch.zeros(1), "has_matches": torch.zeros(1),
             "K0": identity_pose, "K1": identity_pose, "R_supervision": identity_pose,
-            "t_supervision": torch.from_numpy(direction).float()[None], "bootstrapped": torch.zeros(1),
+            "t_supervision": direction, "bootstrapped": torch.zeros(1),
             "F_directions": torch.zeros(1, 0, 3)}

@@ -43,11 +43,11 @@ def soft_argmax_refine(score_map, points, radius=SOFT_RADIUS, temperature=SOFT_T
     padded = F.pad(score_map[:, 0], (radius,) * 4).flatten(1)  # [N, (H + 2r) (W + 2r)]
     steps = torch.arange(-radius, radius + 1, device=score_map.device)
     dy, dx = torch.meshgrid(steps, steps, indexing="ij")
-    offsets = torch.stack([dx.flatten(), dy.flatten()], -1).to(score_map.dtype)  # [K, 2] (x, y)
-    xy = points.long()[:, :, None] + offsets.long() + radius  # [N, L, K, 2] in the padded map
+    offsets = torch.stack([dx.flatten(), dy.flatten()], -1)  # [K, 2] integer (x, y)
+    xy = points.long()[:, :, None] + offsets + radius  # [N, L, K, 2] in the padded map
     window = padded.gather(1, (xy[..., 1] * (width + 2 * radius) + xy[..., 0]).flatten(1)).view(xy.shape[:3])
     weights = torch.softmax((window - window.amax(-1, keepdim=True)) / temperature, -1)
-    return points + weights @ offsets
+    return points + weights @ offsets.to(score_map.dtype)
 
 
 def dense_map_channels_last(aliked, image):
@@ -58,7 +58,9 @@ def dense_map_channels_last(aliked, image):
     Why: kornia's ``channels_last=True`` converts only the concatenated full-resolution map (a 128-channel copy of
     every pixel) before normalising it; on the CPU that copy and the normalisation of a channel-major map are most of
     the time after the convolutions. The map of a 640 x 480 pair measured 0.50-0.53 s here against 0.68-1.15 s
-    through kornia's option (three interleaved runs, 2 threads), the values equal to 5e-7 (docs/speed.md).
+    through kornia's option (three interleaved runs, 2 threads), the values equal to 5e-7 (docs/speed.md). A
+    channels_last image through kornia's own forward is not enough (0.81 s in five interleaved runs against 0.52
+    here): its upsampled levels leave the layout, so the concatenated map is copied again.
     """
     channels_last = torch.channels_last
     padder = InputPadder(image.shape[-2], image.shape[-1], ALIKED_STRIDE)
